@@ -1,0 +1,1 @@
+"""Built-in excitation profiles and control scenarios (TOML data, installed with tecctl)."""

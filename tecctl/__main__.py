@@ -1,0 +1,3 @@
+from tecctl.cli import main
+
+main()

@@ -1,0 +1,91 @@
+"""What every command shares: consoles, the error edge, and driver options."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from tecctl.errors import ConfigError, TecctlError
+
+err_console = Console(stderr=True)
+out_console = Console()
+
+DriverOpt = Annotated[str, typer.Option("--driver", "-d", help="Driver name (see `tecctl drivers`).",
+                                        envvar="TECCTL_DRIVER")]
+PresetOpt = Annotated[str, typer.Option(help="Simulated plant preset: paper or butterfly.",
+                                        envvar="TECCTL_PRESET")]
+ModuleOpt = Annotated[str | None, typer.Option(
+    "--module", "-m", help="Module serial number; on sim it seeds a reproducible ±10 % spread.")]
+PortOpt = Annotated[str | None, typer.Option(
+    help="Serial port or pyserial URL (/dev/ttyUSB0, socket://host:port, loop://).",
+    envvar="TECCTL_PORT")]
+AddressOpt = Annotated[int | None, typer.Option(help="Device address (MeCom) or node id (CAN).")]
+BaudOpt = Annotated[int | None, typer.Option(help="Serial baud rate (driver default if unset).")]
+InterfaceOpt = Annotated[str | None, typer.Option(help="python-can interface (socketcan, pcan, virtual, …).")]
+ChannelOpt = Annotated[str | None, typer.Option(help="python-can channel (can0, PCAN_USBBUS1, …).")]
+TimeoutOpt = Annotated[float | None, typer.Option(help="Per-request timeout in seconds.")]
+RealtimeOpt = Annotated[bool, typer.Option(help="Run the simulator in wall-clock time.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")]
+CurrentLimitOpt = Annotated[float, typer.Option(help="Current clamp (A).")]
+TcMinOpt = Annotated[float, typer.Option(help="Lower edge of the Tc safety window (°C).")]
+TcMaxOpt = Annotated[float, typer.Option(help="Upper edge of the Tc safety window (°C).")]
+
+
+@contextmanager
+def error_edge() -> Iterator[None]:
+    """Turn domain errors into one line on stderr and a non-zero exit (never a traceback)."""
+    try:
+        yield
+    except TecctlError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise typer.Exit(exc.exit_code) from None
+    except KeyboardInterrupt:
+        err_console.print("[bold yellow]interrupted[/]: output disabled")
+        raise typer.Exit(130) from None
+
+
+def driver_options(cls: type[Any], given: dict[str, Any]) -> dict[str, Any]:
+    """Keep the options the user set; refuse ones this driver does not take."""
+    accepted = set(inspect.signature(cls.__init__).parameters)
+    out: dict[str, Any] = {}
+    for key, value in given.items():
+        if value is None:
+            continue
+        if key not in accepted:
+            raise ConfigError(f"driver {cls.name!r} does not take --{key.replace('_', '-')}")
+        out[key] = value
+    return out
+
+
+def print_json(data: Any) -> None:
+    sys.stdout.write(json.dumps(data, indent=2, default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    return str(o)
+
+
+def lazy(module: str, attr: str) -> Callable[..., Any]:
+    def call(*args: Any, **kwargs: Any) -> Any:
+        import importlib
+
+        return getattr(importlib.import_module(module), attr)(*args, **kwargs)
+
+    return call

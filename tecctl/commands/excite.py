@@ -1,0 +1,115 @@
+"""``tecctl excite``: drive an excitation profile and log the cold-side response."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from tecctl.commands.common import (
+    AddressOpt, BaudOpt, ChannelOpt, CurrentLimitOpt, DriverOpt, InterfaceOpt, JsonOpt, ModuleOpt,
+    PortOpt, PresetOpt, RealtimeOpt, TcMaxOpt, TcMinOpt, TimeoutOpt, driver_options, err_console,
+    error_edge, out_console, print_json,
+)
+from tecctl.errors import LimitTrip, TecctlError
+
+
+def excite(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Log directory to write.")],
+    profile: Annotated[str, typer.Option("--profile", "-p",
+                                         help="Profile name (see `tecctl profiles`) or TOML path.")
+                       ] = "calibration",
+    driver: DriverOpt = "sim",
+    module: ModuleOpt = None,
+    preset: PresetOpt = "paper",
+    duration: Annotated[float | None, typer.Option(help="Cap the total duration (s).")] = None,
+    seed: Annotated[int | None, typer.Option(help="Override the profile's seed.")] = None,
+    realtime: RealtimeOpt = False,
+    port: PortOpt = None,
+    address: AddressOpt = None,
+    baud: BaudOpt = None,
+    interface: InterfaceOpt = None,
+    channel: ChannelOpt = None,
+    timeout: TimeoutOpt = None,
+    current_limit: CurrentLimitOpt = 1.5,
+    tc_min: TcMinOpt = -5.0,
+    tc_max: TcMaxOpt = 85.0,
+    force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Drive an excitation profile through a driver and log every sample.
+
+    The log (meta.json + samples.csv) is written as samples arrive; an interrupted sweep keeps what
+    it took and is marked incomplete.
+    """
+    from tecctl.log.writer import LogWriter
+    from tecctl.profiles import load_profile
+    from tecctl.sweep import run_sweep
+    from tecctl_drivers.base import Limits
+    from tecctl_drivers.registry import get_driver_class
+
+    with error_edge():
+        if duration is not None and duration <= 0:
+            raise typer.BadParameter("--duration must be positive")
+        limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+        prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
+        cls = get_driver_class(driver)
+        opts = driver_options(cls, {
+            "preset": preset if cls.simulated else None,
+            "module": module if cls.simulated else None,
+            "seed": prof.seed if cls.simulated else None,
+            "realtime": realtime if cls.simulated else None,
+            "port": port, "address": address, "baud": baud, "interface": interface,
+            "channel": channel, "timeout": timeout,
+        })
+        drv = cls(limits=limits, **opts)
+        meta = {
+            "kind": "sweep", "module": module, "driver": driver, "preset": preset if cls.simulated else None,
+            "profile": prof.name, "profile_source": prof.source, "profile_seed": prof.seed,
+            "sample_period_s": prof.sample_period, "limits": limits.__dict__,
+        }
+        writer = LogWriter(out, meta, with_truth=cls.simulated, force=force)
+        n_total = sum(len(r.current) for r in prof.runs)
+        complete, reason = False, "interrupted"
+        try:
+            with drv:
+                writer.meta["device"] = drv.describe()
+                with Progress(TextColumn("[bold]excite[/] {task.description}"), BarColumn(),
+                              TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                              TimeRemainingColumn(), console=err_console, transient=json_out,
+                              disable=not err_console.is_terminal and json_out) as bar:
+                    task = bar.add_task("", total=n_total)
+
+                    def show(n: int, s: object, i: float) -> None:
+                        bar.update(task, completed=n,
+                                   description=f"t={s.t:8.1f}s Tc={s.tc:7.3f}°C I={i:+.3f}A")  # type: ignore[attr-defined]
+
+                    res = run_sweep(drv, prof, writer, progress=show)
+                    bar.update(task, completed=n_total)
+            complete, reason = True, "completed"
+        except LimitTrip as exc:
+            reason = f"limit trip: {exc}"
+            raise
+        except TecctlError as exc:
+            reason = f"{type(exc).__name__}: {exc}"
+            raise
+        except KeyboardInterrupt:
+            reason = "interrupted (Ctrl-C)"
+            raise
+        except Exception as exc:
+            reason = f"unexpected {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            writer.close(complete, reason, extra={"clamped_commands": drv.clamped_commands})
+            if not complete:
+                err_console.print(f"[yellow]{writer.n_samples} samples kept in {out} (marked incomplete)[/]")
+        summary = {"path": str(out), "samples": res.samples, "runs": res.runs,
+                   "duration_s": round(res.duration_s, 3), "driver": driver, "module": module,
+                   "profile": prof.name, "complete": True}
+        if json_out:
+            print_json(summary)
+        else:
+            out_console.print(f"wrote {res.samples} samples in {res.runs} runs "
+                              f"({res.duration_s:.0f} s) to {out}")

@@ -1,0 +1,65 @@
+"""One exception tree for tecctl. The CLI turns any :class:`TecctlError` into a one-line message
+and a non-zero exit; everything else is a bug and keeps its traceback.
+
+::
+
+    TecctlError
+     +-- ConfigError            bad profile / scenario / option / model file
+     +-- LogError               a sweep log that is missing, malformed or incomplete
+     +-- DriverError            anything a driver raises
+     |    +-- DriverNotAvailable    unknown driver, or a dependency / port that is missing
+     |    +-- DriverInitError       the board did not come up (wrong id, refused settings)
+     |    +-- DriverOperationError  a command failed (device error reply, protocol violation)
+     |    |    +-- DeviceError          the board answered with an error code
+     |    +-- DriverTimeout         no (valid) reply in time, after retries
+     +-- LimitTrip              a safety limit (current clamp, Tc window) stopped the run
+"""
+
+from __future__ import annotations
+
+
+class TecctlError(Exception):
+    """Base of every error tecctl reports to a user. ``exit_code`` is what the CLI exits with."""
+
+    exit_code = 1
+
+
+class ConfigError(TecctlError):
+    exit_code = 2
+
+
+class LogError(TecctlError):
+    exit_code = 2
+
+
+class DriverError(TecctlError):
+    exit_code = 3
+
+
+class DriverNotAvailable(DriverError):
+    pass
+
+
+class DriverInitError(DriverError):
+    pass
+
+
+class DriverOperationError(DriverError):
+    pass
+
+
+class DeviceError(DriverOperationError):
+    """An error reply from the board, with its numeric ``code`` and the vendor's ``meaning``."""
+
+    def __init__(self, code: int, meaning: str) -> None:
+        super().__init__(f"device error {code}: {meaning}")
+        self.code = code
+        self.meaning = meaning
+
+
+class DriverTimeout(DriverError):
+    pass
+
+
+class LimitTrip(TecctlError):
+    exit_code = 4

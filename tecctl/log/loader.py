@@ -1,0 +1,97 @@
+"""Validating loader for sweep logs."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tecctl.errors import LogError
+from tecctl.log.writer import BASE_COLUMNS, LOG_FORMAT, TRUTH_COLUMNS
+
+
+@dataclass
+class SweepLog:
+    """A validated log. ``data[col]`` are float arrays of shape (n_samples,)."""
+
+    path: Path
+    meta: dict[str, Any]
+    data: dict[str, np.ndarray]
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.data["t_s"])
+
+    @property
+    def has_truth(self) -> bool:
+        return all(c in self.data for c in TRUTH_COLUMNS)
+
+    @property
+    def period(self) -> float:
+        return float(self.meta["sample_period_s"])
+
+    def runs(self) -> list[dict[str, np.ndarray]]:
+        """The log split into its runs, in order; each a dict of column -> array."""
+        run = self.data["run"].astype(int)
+        cuts = np.flatnonzero(np.diff(run)) + 1
+        bounds = [0, *cuts.tolist(), len(run)]
+        return [{k: v[a:b] for k, v in self.data.items()} for a, b in zip(bounds[:-1], bounds[1:],
+                                                                          strict=True)]
+
+
+def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
+    """Load and validate a log directory; raises :class:`LogError` with one clear line if bad."""
+    p = Path(path)
+    if not p.is_dir():
+        raise LogError(f"{p}: no such log directory")
+    meta_path, csv_path = p / "meta.json", p / "samples.csv"
+    if not meta_path.is_file() or not csv_path.is_file():
+        raise LogError(f"{p}: not a tecctl log (needs meta.json and samples.csv)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise LogError(f"{meta_path}: malformed JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != LOG_FORMAT:
+        raise LogError(f"{meta_path}: unknown log format {meta.get('format') if isinstance(meta, dict) else meta!r}")
+    if not meta.get("complete", False) and not allow_incomplete:
+        raise LogError(f"{p}: incomplete log ({meta.get('end_reason', 'no reason recorded')}); "
+                       "re-run the sweep or pass --allow-incomplete")
+    try:
+        period = float(meta["sample_period_s"])
+    except (KeyError, TypeError, ValueError):
+        raise LogError(f"{meta_path}: missing or invalid sample_period_s") from None
+    with csv_path.open() as f:
+        header = f.readline().strip().split(",")
+    missing = [c for c in BASE_COLUMNS if c not in header]
+    if missing:
+        raise LogError(f"{csv_path}: missing columns {', '.join(missing)}")
+    try:
+        raw = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as exc:
+        raise LogError(f"{csv_path}: malformed row ({exc})") from None
+    if raw.size == 0:
+        raise LogError(f"{csv_path}: no samples")
+    if raw.shape[1] != len(header):
+        raise LogError(f"{csv_path}: rows have {raw.shape[1]} fields, header has {len(header)}")
+    data = {c: raw[:, k] for k, c in enumerate(header)}
+    for c in BASE_COLUMNS:
+        bad = np.flatnonzero(~np.isfinite(data[c]))
+        if bad.size:
+            raise LogError(f"{csv_path}: NaN or infinite {c} at row {int(bad[0]) + 2}")
+    run = data["run"]
+    if np.any(np.diff(run) < 0) or np.any(run != np.round(run)):
+        raise LogError(f"{csv_path}: run index must be a non-decreasing integer")
+    t = data["t_s"]
+    same_run = np.diff(run) == 0
+    dts = np.diff(t)[same_run]
+    if np.any(dts <= 0):
+        row = int(np.flatnonzero(same_run & (np.diff(t) <= 0))[0]) + 3
+        raise LogError(f"{csv_path}: time goes backwards at row {row}")
+    if dts.size and np.max(np.abs(dts - period)) > 0.25 * period:
+        row = int(np.flatnonzero(same_run & (np.abs(np.diff(t) - period) > 0.25 * period))[0]) + 3
+        raise LogError(f"{csv_path}: sample period {float(np.diff(t)[row - 3]):.4g} s at row {row} "
+                       f"does not match the declared {period:g} s")
+    return SweepLog(path=p, meta=meta, data=data)
