@@ -97,6 +97,19 @@ class SimDriver(Driver):
             self.plant.reset(initial_tc)
         self._t_plant = self.clock.now()
 
+    def settle_at(self, tc: float) -> float:
+        """Put the module in the steady state that holds the cold side at ``tc`` °C and return
+        the holding current (A). Simulator only: a board is pre-rolled by the loop instead."""
+        from tecctl.plant.threenode import PlantState, holding_current, steady_state
+
+        self._advance()
+        i_hold = holding_current(self.params, tc, self.plant.q_laser, self.plant.t_amb)
+        self.plant.state = PlantState(*steady_state(self.params, i_hold, self.plant.q_laser,
+                                                    self.plant.t_amb))
+        self._command = i_hold
+        self._t_plant = self.clock.now()
+        return i_hold
+
     def set_heat_load(self, watts: float) -> None:
         """Change the laser heat load (a bias-current step); a simulator-only disturbance."""
         self._advance()

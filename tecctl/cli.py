@@ -6,6 +6,7 @@ from __future__ import annotations
 import typer
 
 from tecctl import __version__
+from tecctl.commands import control as _control
 from tecctl.commands import excite as _excite
 from tecctl.commands import info as _info
 
@@ -32,6 +33,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 app.command()(_excite.excite)
+app.command()(_control.control)
 app.command()(_info.drivers)
 app.command()(_info.profiles)
 

@@ -18,7 +18,8 @@ TRUTH_COLUMNS = ["sim_tc_c", "sim_tm_c", "sim_th_c", "sim_q_w", "sim_dtc_dt_ks"]
 TRUTH_KEYS = ["tc", "tm", "th", "q_load", "dtc_dt"]
 UNITS = {"run": "index", "t_s": "s since run start", "tc_c": "°C", "i_set_a": "A", "i_meas_a": "A",
          "sim_tc_c": "°C", "sim_tm_c": "°C", "sim_th_c": "°C", "sim_q_w": "W",
-         "sim_dtc_dt_ks": "K/s"}
+         "sim_dtc_dt_ks": "K/s", "setpoint_c": "°C", "u_ff_a": "A", "u_fb_a": "A",
+         "alpha_ff": "1", "dist_a": "A"}
 LOG_FORMAT = "tecctl-log/1"
 
 
@@ -40,7 +41,8 @@ class LogWriter:
     """
 
     def __init__(self, path: str | Path, meta: dict[str, Any], with_truth: bool,
-                 force: bool = False, flush_interval: float = 0.2) -> None:
+                 force: bool = False, flush_interval: float = 0.2,
+                 extra_columns: list[str] | None = None) -> None:
         self.path = Path(path)
         if self.path.exists() and any(self.path.iterdir()) and not force:
             raise ConfigError(f"output {self.path} exists and is not empty (use --force to overwrite)")
@@ -53,7 +55,8 @@ class LogWriter:
             raise ConfigError(f"cannot write to {self.path}: {exc.strerror or exc}") from None
         for stale in ("samples.csv", "meta.json"):
             (self.path / stale).unlink(missing_ok=True)
-        self.columns = BASE_COLUMNS + (TRUTH_COLUMNS if with_truth else [])
+        self.extra_columns = list(extra_columns or [])
+        self.columns = BASE_COLUMNS + (TRUTH_COLUMNS if with_truth else []) + self.extra_columns
         self.with_truth = with_truth
         self.meta: dict[str, Any] = {
             "format": LOG_FORMAT,
@@ -62,7 +65,7 @@ class LogWriter:
             "complete": False,
             "end_reason": "in progress",
             "columns": self.columns,
-            "units": {c: UNITS[c] for c in self.columns},
+            "units": {c: UNITS.get(c, "") for c in self.columns},
             "runs": [],
             "n_samples": 0,
             **meta,
@@ -83,11 +86,15 @@ class LogWriter:
         self._sync_meta()
         return self._run_index
 
-    def write(self, t_run: float, sample: Sample, i_set: float) -> None:
+    def write(self, t_run: float, sample: Sample, i_set: float,
+              extra: dict[str, float] | None = None) -> None:
         row = f"{self._run_index},{t_run:.6f},{sample.tc:.6f},{i_set:.6f},{sample.current:.6f}"
         if self.with_truth:
             tr = sample.truth or {}
             row += "," + ",".join(f"{tr.get(k, float('nan')):.9g}" for k in TRUTH_KEYS)
+        if self.extra_columns:
+            ex = extra or {}
+            row += "," + ",".join(f"{ex.get(k, float('nan')):.9g}" for k in self.extra_columns)
         self._csv.write(row + "\n")
         self.n_samples += 1
         self.meta["runs"][-1]["n_samples"] += 1

@@ -1,0 +1,174 @@
+"""``tecctl control``: run a controller in closed loop on one scenario and measure it."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from tecctl.commands.common import (
+    AddressOpt, BaudOpt, ChannelOpt, CurrentLimitOpt, DriverOpt, InterfaceOpt, JsonOpt, ModuleOpt,
+    PortOpt, PresetOpt, RealtimeOpt, TcMaxOpt, TcMinOpt, TimeoutOpt, driver_options, err_console,
+    error_edge, out_console, print_json,
+)
+from tecctl.errors import ConfigError, TecctlError
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return "n/a" if math.isnan(v) else f"{v:.2f}"
+    return str(v)
+
+
+def metrics_table(title: str, rows: dict[str, dict[str, Any]]) -> Table:
+    from tecctl.control.metrics import METRIC_COLUMNS
+
+    present = [(k, h) for k, h in METRIC_COLUMNS if any(k in r for r in rows.values())]
+    t = Table(title=title)
+    t.add_column("controller")
+    for _, h in present:
+        t.add_column(h, justify="right")
+    for name, r in rows.items():
+        t.add_row(name, *(_fmt(r.get(k, float("nan"))) for k, _ in present))
+    return t
+
+
+def control(
+    controller: Annotated[str, typer.Option("--controller", "-c",
+                                            help="pid, is-pid, nn+pid or pinn+pid.")] = "pinn+pid",
+    scenario: Annotated[str, typer.Option("--scenario", "-s",
+                                          help="step, tracking, disturbance, … or a TOML path.")
+                        ] = "step",
+    model: Annotated[Path | None, typer.Option(
+        help="Model directory from `tecctl fit` (a PINN/NN artifact, or a directory holding "
+             "pinn/ and nn/ from `fit --model both`).")] = None,
+    compare: Annotated[str | None, typer.Option(
+        help="Comma-separated controllers run on the same plant, side by side.")] = None,
+    driver: DriverOpt = "sim",
+    module: ModuleOpt = None,
+    preset: PresetOpt = "paper",
+    realtime: RealtimeOpt = False,
+    port: PortOpt = None,
+    address: AddressOpt = None,
+    baud: BaudOpt = None,
+    interface: InterfaceOpt = None,
+    channel: ChannelOpt = None,
+    timeout: TimeoutOpt = None,
+    current_limit: CurrentLimitOpt = 1.5,
+    tc_min: TcMinOpt = -5.0,
+    tc_max: TcMaxOpt = 85.0,
+    seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
+    preroll: Annotated[float, typer.Option(
+        help="Seconds to hold the initial setpoint before a run on real boards (unlogged).")] = 60.0,
+    plot: Annotated[Path | None, typer.Option(help="Write the Fig. 5-7 style plot (PNG).")] = None,
+    log: Annotated[Path | None, typer.Option(help="Log directory (one per controller with --compare).")
+                   ] = None,
+    force: Annotated[bool, typer.Option(help="Overwrite existing log directories.")] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Run a controller in closed loop at 100 Hz against the simulator or a board, and measure it.
+
+    Metrics (see README): steady-state error, settling time (±10 mK and 2 % bands), RMSE,
+    stability (peak-to-peak), overshoot, peak disturbance deviation and recovery time.
+    """
+    from tecctl.control.controllers import make_controller
+    from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
+    from tecctl.control.scenarios import load_scenario
+    from tecctl.log.writer import LogWriter
+    from tecctl_drivers.base import Limits
+    from tecctl_drivers.registry import get_driver_class
+
+    with error_edge():
+        names = [c.strip() for c in compare.split(",")] if compare else [controller]
+        scen = load_scenario(scenario)
+        limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+        cls = get_driver_class(driver)
+        needs = {n.split("+")[0] for n in names if "+" in n}
+        models = load_models(model, needs) if needs else {}
+        results: dict[str, Any] = {}
+        for name in names:
+            ctrl = make_controller(name, models)
+            opts = driver_options(cls, {
+                "preset": preset if cls.simulated else None,
+                "module": module if cls.simulated else None,
+                "seed": seed if cls.simulated else None,
+                "realtime": realtime if cls.simulated else None,
+                "port": port, "address": address, "baud": baud, "interface": interface,
+                "channel": channel, "timeout": timeout,
+            })
+            drv = cls(limits=limits, **opts)
+            writer = None
+            if log is not None:
+                path = log / name.replace("+", "_") if len(names) > 1 else log
+                writer = LogWriter(path, {
+                    "kind": "control", "module": module, "driver": driver, "controller": name,
+                    "preset": preset if cls.simulated else None, "scenario": scen.to_dict(),
+                    "sample_period_s": 0.01, "limits": limits.__dict__,
+                }, with_truth=cls.simulated, force=force, extra_columns=CONTROL_COLUMNS)
+            complete, reason = False, "interrupted"
+            try:
+                with drv, Progress(TextColumn(f"[bold]{name}[/] {{task.description}}"), BarColumn(),
+                                   TimeElapsedColumn(), console=err_console,
+                                   transient=True) as bar:
+                    task = bar.add_task("", total=scen.duration)
+
+                    def show(t: float, tc: float, u: float) -> None:
+                        bar.update(task, completed=t,
+                                   description=f"t={t:6.1f}s Tc={tc:7.3f}°C I={u:+.3f}A")
+
+                    if writer is not None:
+                        writer.meta["device"] = drv.describe()
+                    res = run_closed_loop(drv, ctrl, scen, writer=writer, progress=show,
+                                          preroll_s=0.0 if cls.simulated else preroll)
+                complete, reason = True, "completed"
+            except TecctlError as exc:
+                reason = f"{type(exc).__name__}: {exc}"
+                raise
+            except KeyboardInterrupt:
+                reason = "interrupted (Ctrl-C)"
+                raise
+            finally:
+                if writer is not None:
+                    writer.close(complete, reason)
+            results[name] = res
+        rows = {n: {**r.metrics, **r.timing()} for n, r in results.items()}
+        if plot is not None:
+            from tecctl.control.plots import plot_runs
+
+            plot_runs(results, f"{scen.name} on {driver} {module or preset}", plot)
+        if json_out:
+            print_json({"scenario": scen.name, "driver": driver, "module": module,
+                        "controllers": rows})
+        else:
+            out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
+            first = next(iter(results.values())).timing()
+            out_console.print(f"[dim]scored on {rows[names[0]]['scored_on']}; compute per cycle "
+                              f"p50 {first['compute_p50_ms']:.3f} ms, p99 "
+                              f"{first['compute_p99_ms']:.3f} ms; overruns "
+                              f"{int(first['overruns'])}[/]")
+
+
+def load_models(model: Path | None, needs: set[str]) -> dict[str, Any]:
+    """Find the PINN and/or NN artifacts a hybrid controller needs."""
+    if model is None:
+        raise ConfigError(f"controllers with feedforward need --model (a `tecctl fit` output); "
+                          f"missing: {', '.join(sorted(needs))}")
+    from tecctl.surrogate.infer import load_predictor
+
+    out: dict[str, Any] = {}
+    for key in needs:
+        candidates = [model / key, model]
+        for c in candidates:
+            if (c / "meta.json").is_file():
+                p = load_predictor(c)
+                if p.variant == key:
+                    out[key] = p
+                    break
+        if key not in out:
+            raise ConfigError(f"no {key.upper()} model found in {model} (looked in {model}/{key} "
+                              f"and {model}); fit one with `tecctl fit … --model both`")
+    return out

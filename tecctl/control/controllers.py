@@ -1,0 +1,233 @@
+"""Controllers of the TEC current. Each takes the measurement, the board's actual current and
+``dt`` explicitly (no clock reads), so it runs identically on the simulator and on hardware.
+
+- ``pid``       the paper's fixed-gain PID (Kp 1.5, Ki 0.08, Kd 0.3, ±1.5 A)
+- ``is-pid``    the same with integral separation (integrator only inside ±``band`` K)
+- ``nn+pid``    u = a_ff·u_ff + a_fb·u_fb with u_ff from inverting the NN surrogate
+- ``pinn+pid``  the same with the residual-correction PINN (the paper's proposal)
+
+The blend (paper section 3.3): a_fb = 0.8 for |e| > 1.0 K, a_ff = 0.8 for |e| < 0.05 K, linear
+in between, a_ff + a_fb = 1; the PID integrator is separated while the error is large.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tecctl.control.pid import PAPER_KD, PAPER_KI, PAPER_KP, PID
+
+
+class Controller(ABC):
+    """One control law. :meth:`update` returns the current (A) to hold for the next ``dt``."""
+
+    name = "abstract"
+
+    def __init__(self) -> None:
+        #: diagnostics of the last update (u_ff, u_fb, alpha_ff, …), logged by the loop
+        self.last: dict[str, float] = {}
+
+    @abstractmethod
+    def reset(self, measurement: float, current: float) -> None:
+        """Bumpless start: the loop is at ``measurement`` °C driving ``current`` A."""
+
+    @abstractmethod
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        """``current`` is the board's actual current during the last period (A)."""
+
+
+@dataclass
+class Gains:
+    kp: float = PAPER_KP
+    ki: float = PAPER_KI
+    kd: float = PAPER_KD
+    limit_a: float = 1.5
+    separation_band_k: float = 0.5
+
+
+class PidController(Controller):
+    name = "pid"
+
+    def __init__(self, gains: Gains | None = None, separation: bool = False) -> None:
+        super().__init__()
+        g = gains or Gains()
+        self.pid = PID(g.kp, g.ki, g.kd, limit_a=g.limit_a,
+                       separation_band_k=g.separation_band_k if separation else None)
+        self.name = "is-pid" if separation else "pid"
+
+    def reset(self, measurement: float, current: float) -> None:
+        self.pid.reset(current)
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        u = float(self.pid.update(setpoint, measurement, dt))
+        self.last = {"u_fb": u, "u_ff": 0.0, "alpha_ff": 0.0}
+        return u
+
+
+def blend_weights(abs_error: float, hi: float = 1.0, lo: float = 0.05, w: float = 0.8
+                  ) -> tuple[float, float]:
+    """(a_ff, a_fb) from the paper's schedule; a_ff + a_fb = 1."""
+    if abs_error >= hi:
+        a_fb = w
+    elif abs_error <= lo:
+        a_fb = 1.0 - w
+    else:
+        a_fb = (1.0 - w) + (2.0 * w - 1.0) * (abs_error - lo) / (hi - lo)
+    return 1.0 - a_fb, a_fb
+
+
+class LagHistory:
+    """Measured T and actual u at the control rate, for the surrogate's lag inputs
+    T(t−Δ), u(t−Δ), T(t−2Δ), u(t−2Δ). Before 2Δ of history exists, the oldest sample stands in
+    (the loop starts settled, so that is what the past was)."""
+
+    def __init__(self, lag_s: float, dt: float) -> None:
+        self.k = max(1, round(lag_s / dt))
+        self.size = 2 * self.k + 1
+        self.t = np.zeros(self.size)
+        self.u = np.zeros(self.size)
+        self.pos = -1
+        self.filled = 0
+
+    def reset(self, temp: float, current: float) -> None:
+        self.t[:] = temp
+        self.u[:] = current
+        self.filled = self.size
+        self.pos = 0
+
+    def push(self, temp: float, current: float) -> None:
+        self.pos = (self.pos + 1) % self.size
+        self.t[self.pos] = temp
+        self.u[self.pos] = current
+
+    def lagged(self) -> tuple[float, float, float, float]:
+        """(T(t−Δ), u(t−Δ), T(t−2Δ), u(t−2Δ))."""
+        i1 = (self.pos - self.k) % self.size
+        i2 = (self.pos - 2 * self.k) % self.size
+        return float(self.t[i1]), float(self.u[i1]), float(self.t[i2]), float(self.u[i2])
+
+
+RawModel = Callable[[np.ndarray], np.ndarray]
+
+
+class SurrogateInverter:
+    """Finds the current within ±limit whose predicted dT/dt equals a target.
+
+    The surrogate is a function of raw rows [t, T, u, T−Δ, u−Δ, T−2Δ, u−2Δ] of shape (n, 7) -> (n,)
+    dT/dt (K/s). The search is a bisection vectorised into ``rounds`` batched evaluations of
+    ``points`` candidates each (2 × 33 points ≈ 10 bisection levels, in two numpy calls instead of
+    ten), then linear interpolation inside the final bracket. Where the prediction is not
+    monotonic, the crossing nearest the previous solution is taken; with no crossing the bound
+    closest to the target is.
+    """
+
+    def __init__(self, model: RawModel, limit_a: float = 1.5, points: int = 33, rounds: int = 2
+                 ) -> None:
+        self.model = model
+        self.limit_a = limit_a
+        self.points = points
+        self.rounds = rounds
+        self._rows = np.zeros((points, 7))
+        self.last_u = 0.0
+
+    def solve(self, target: float, t: float, temp: float, lags: tuple[float, float, float, float]
+              ) -> float:
+        rows = self._rows
+        rows[:, 0] = t
+        rows[:, 1] = temp
+        rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6] = lags
+        lo, hi = -self.limit_a, self.limit_a
+        for _ in range(self.rounds):
+            grid = np.linspace(lo, hi, self.points)
+            rows[:, 2] = grid
+            f = self.model(rows) - target
+            s = np.signbit(f)
+            cross = np.flatnonzero(s[1:] != s[:-1])
+            if cross.size == 0:
+                u = float(grid[int(np.argmin(np.abs(f)))])
+                self.last_u = u
+                return u
+            j = int(cross[np.argmin(np.abs(grid[cross] - self.last_u))])
+            lo, hi = float(grid[j]), float(grid[j + 1])
+            f_lo, f_hi = float(f[j]), float(f[j + 1])
+        u = lo + (hi - lo) * f_lo / (f_lo - f_hi) if f_lo != f_hi else 0.5 * (lo + hi)
+        self.last_u = u
+        return u
+
+
+@dataclass
+class ReferenceModel:
+    """The desired dT/dt the feedforward asks the surrogate for: a first-order approach to the
+    setpoint with time constant ``tau_s``, rate-limited to ``max_rate_ks``::
+
+        dT*/dt = clip((r − T) / tau_s, −max_rate, +max_rate)
+
+    At the setpoint it asks for 0 K/s, i.e. the holding current; on a step it asks for the
+    fastest approach the time constant and rate limit allow. Defaults: 2 s, 1 K/s."""
+
+    tau_s: float = 2.0
+    max_rate_ks: float = 1.0
+
+    def desired_rate(self, setpoint: float, temp: float) -> float:
+        return float(np.clip((setpoint - temp) / self.tau_s, -self.max_rate_ks, self.max_rate_ks))
+
+
+class HybridController(Controller):
+    """u = a_ff·u_ff + a_fb·u_fb (paper section 3.3)."""
+
+    def __init__(self, model: RawModel, name: str, gains: Gains | None = None, lag_s: float = 0.5,
+                 dt: float = 0.01, reference: ReferenceModel | None = None) -> None:
+        super().__init__()
+        g = gains or Gains()
+        self.name = name
+        self.limit_a = g.limit_a
+        self.pid = PID(g.kp, g.ki, g.kd, limit_a=g.limit_a, separation_band_k=g.separation_band_k)
+        self.inverter = SurrogateInverter(model, g.limit_a)
+        self.history = LagHistory(lag_s, dt)
+        self.reference = reference or ReferenceModel()
+        self.t = 0.0
+
+    def reset(self, measurement: float, current: float) -> None:
+        self.pid.reset(current)
+        self.history.reset(measurement, current)
+        self.inverter.last_u = current
+        self.t = 0.0
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        # The history holds the actual current of each past period; the newest entry is the
+        # current that produced this measurement's trend.
+        self.history.push(measurement, current)
+        self.t += dt
+        target = self.reference.desired_rate(setpoint, measurement)
+        u_ff = self.inverter.solve(target, self.t, measurement, self.history.lagged())
+        u_fb = float(self.pid.update(setpoint, measurement, dt))
+        a_ff, a_fb = blend_weights(abs(setpoint - measurement))
+        u = float(np.clip(a_ff * u_ff + a_fb * u_fb, -self.limit_a, self.limit_a))
+        self.last = {"u_ff": u_ff, "u_fb": u_fb, "alpha_ff": a_ff}
+        return u
+
+
+CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid")
+
+
+def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gains | None = None,
+                    dt: float = 0.01) -> Controller:
+    """Build a controller by name; ``models`` maps "pinn"/"nn" to raw-row predictors."""
+    from tecctl.errors import ConfigError
+
+    models = models or {}
+    if name == "pid":
+        return PidController(gains)
+    if name == "is-pid":
+        return PidController(gains, separation=True)
+    if name in ("nn+pid", "pinn+pid"):
+        key = name.split("+")[0]
+        if key not in models:
+            raise ConfigError(f"controller {name!r} needs a {key.upper()} model (--model DIR)")
+        m = models[key]
+        return HybridController(m.predict_raw, name, gains, lag_s=getattr(m, "lag_s", 0.5), dt=dt)
+    raise ConfigError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")

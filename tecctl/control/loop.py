@@ -1,0 +1,146 @@
+"""The fixed-rate closed loop: read, compute, command, log — on any driver.
+
+Time comes from the driver's clock: on hardware (and ``sim --realtime``) the monotonic clock, and
+each cycle starts at ``t0 + k·dt`` (deadlines do not drift); on the simulator without
+``--realtime`` a virtual clock that jumps, so a 100 s scenario takes what the CPU needs.
+The loop records the cycle-start error (jitter), the compute latency of the controller alone,
+and overruns (a cycle that ended after the next one should have started).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tecctl.control.controllers import Controller
+from tecctl.control.metrics import compute_metrics
+from tecctl.control.scenarios import Scenario
+from tecctl.log.writer import LogWriter
+from tecctl_drivers.base import Driver
+
+CONTROL_COLUMNS = ["setpoint_c", "u_ff_a", "u_fb_a", "alpha_ff", "dist_a"]
+
+
+@dataclass
+class LoopResult:
+    """Arrays of shape (n_cycles,) plus timing statistics."""
+
+    t: np.ndarray
+    tc_meas: np.ndarray
+    tc_true: np.ndarray | None
+    tm_true: np.ndarray | None
+    th_true: np.ndarray | None
+    setpoint: np.ndarray
+    current: np.ndarray
+    u_ff: np.ndarray
+    u_fb: np.ndarray
+    jitter_s: np.ndarray
+    compute_s: np.ndarray
+    overruns: int
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def timing(self) -> dict[str, float]:
+        j, c = np.abs(self.jitter_s), self.compute_s
+        return {"jitter_p50_ms": 1e3 * float(np.percentile(j, 50)),
+                "jitter_p99_ms": 1e3 * float(np.percentile(j, 99)),
+                "compute_p50_ms": 1e3 * float(np.percentile(c, 50)),
+                "compute_p99_ms": 1e3 * float(np.percentile(c, 99)),
+                "overruns": float(self.overruns)}
+
+
+def settle_plant(driver: Driver, tc: float) -> float | None:
+    """Put a simulated module in the steady state holding ``tc``; returns the holding current,
+    or None for a real board (which the caller pre-rolls instead)."""
+    settle = getattr(driver, "settle_at", None)
+    if settle is None:
+        return None
+    return float(settle(tc))
+
+
+def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, dt: float = 0.01,
+                    writer: LogWriter | None = None,
+                    progress: Callable[[float, float, float], None] | None = None,
+                    preroll_s: float = 0.0) -> LoopResult:
+    """Run ``scenario`` with ``controller`` on an *open* driver and return what happened.
+
+    The caller owns the driver's context (the output is disabled on every way out) and the
+    writer. On the simulator the module starts settled at the scenario's initial setpoint; on a
+    board the loop first runs ``preroll_s`` seconds at that setpoint, unlogged.
+    """
+    clock = driver.clock
+    n = round(scenario.duration / dt)
+    t_arr = np.empty(n)
+    meas, cur, sp, uff, ufb = (np.empty(n) for _ in range(5))
+    jit, comp = np.empty(n), np.empty(n)
+    truth = np.full((n, 3), np.nan)
+    has_truth = False
+    overruns = 0
+
+    hold = settle_plant(driver, scenario.initial_tc)
+    driver.enable_output()
+    if hold is not None:
+        driver.set_current(hold)
+        first = driver.read()
+        controller.reset(first.tc, hold)
+    else:
+        first = driver.read()
+        controller.reset(first.tc, first.current)
+        t_pre = clock.now()
+        k = 0
+        while clock.now() - t_pre < preroll_s:
+            clock.sleep_until(t_pre + k * dt)
+            s = driver.read()
+            driver.set_current(controller.update(scenario.initial_tc, s.tc, s.current, dt))
+            k += 1
+    if writer is not None:
+        writer.begin_run({"scenario": scenario.name, "controller": controller.name})
+
+    sim_setters = {"heat_load": getattr(driver, "set_heat_load", None),
+                   "ambient": getattr(driver, "set_ambient", None)}
+    base_q = getattr(getattr(driver, "plant", None), "q_laser", None)
+    base_ta = getattr(getattr(driver, "plant", None), "t_amb", None)
+    kinds = {d.kind for d in scenario.disturbances}
+    t0 = clock.now()
+    for k in range(n):
+        target = t0 + k * dt
+        clock.sleep_until(target)
+        start = clock.now()
+        tk = k * dt
+        if "heat_load" in kinds and sim_setters["heat_load"] and base_q is not None:
+            sim_setters["heat_load"](base_q + scenario.disturbance("heat_load", tk))
+        if "ambient" in kinds and sim_setters["ambient"] and base_ta is not None:
+            sim_setters["ambient"](base_ta + scenario.disturbance("ambient", tk))
+        s = driver.read()
+        r = scenario.setpoint(tk)
+        c0 = time.perf_counter()
+        u = controller.update(r, s.tc, s.current, dt)
+        comp[k] = time.perf_counter() - c0
+        d = scenario.disturbance("current", tk) if "current" in kinds else 0.0
+        driver.set_current(u + d)
+        t_arr[k], meas[k], cur[k], sp[k] = tk, s.tc, s.current, r
+        uff[k] = controller.last.get("u_ff", 0.0)
+        ufb[k] = controller.last.get("u_fb", u)
+        jit[k] = start - target
+        if s.truth is not None:
+            has_truth = True
+            truth[k] = (s.truth["tc"], s.truth["tm"], s.truth["th"])
+        if writer is not None:
+            writer.write(tk, s, u + d, extra={
+                "setpoint_c": r, "u_ff_a": uff[k], "u_fb_a": ufb[k],
+                "alpha_ff": controller.last.get("alpha_ff", 0.0), "dist_a": d})
+        if clock.now() > target + dt:
+            overruns += 1
+        if progress is not None and k % 100 == 0:
+            progress(tk, s.tc, u)
+    if writer is not None:
+        writer.end_run()
+    res = LoopResult(t_arr, meas, truth[:, 0] if has_truth else None,
+                     truth[:, 1] if has_truth else None, truth[:, 2] if has_truth else None,
+                     sp, cur, uff, ufb, jit, comp, overruns)
+    res.metrics = compute_metrics(t_arr, res.tc_true if has_truth else meas, scenario)
+    res.metrics["scored_on"] = "true Tc (simulator)" if has_truth else "measured Tc"
+    return res
