@@ -175,6 +175,7 @@ class Driver(ABC):
     def start_run(self, initial_tc: float | None = None) -> None:
         """Begin one run of a profile. The simulator puts the module at rest at ``initial_tc``;
         a real board cannot, and starts from wherever it is."""
+        return None
 
     def describe(self) -> dict[str, Any]:
         """Self-description written into every log (board id, firmware, port, …)."""
@@ -202,3 +203,4 @@ class Driver(ABC):
 
     def _apply_current_limit(self, amps: float) -> None:
         """Write the limit into the board's own hardware limit, where it has one."""
+        return None

@@ -11,9 +11,25 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from tecctl.commands.common import (
-    AddressOpt, BaudOpt, ChannelOpt, CurrentLimitOpt, DriverOpt, InterfaceOpt, JsonOpt, ModuleOpt,
-    PortOpt, PresetOpt, RealtimeOpt, TcMaxOpt, TcMinOpt, TimeoutOpt, driver_options, err_console,
-    error_edge, out_console, print_json,
+    AddressOpt,
+    BaudOpt,
+    ChannelOpt,
+    CurrentLimitOpt,
+    DriverOpt,
+    InterfaceOpt,
+    JsonOpt,
+    ModuleOpt,
+    PortOpt,
+    PresetOpt,
+    RealtimeOpt,
+    TcMaxOpt,
+    TcMinOpt,
+    TimeoutOpt,
+    driver_options,
+    err_console,
+    error_edge,
+    out_console,
+    print_json,
 )
 from tecctl.errors import ConfigError, TecctlError
 
@@ -116,7 +132,7 @@ def control(
                                    transient=True) as bar:
                     task = bar.add_task("", total=scen.duration)
 
-                    def show(t: float, tc: float, u: float) -> None:
+                    def show(t: float, tc: float, u: float, task: Any = task) -> None:
                         bar.update(task, completed=t,
                                    description=f"t={t:6.1f}s Tc={tc:7.3f}°C I={u:+.3f}A")
 

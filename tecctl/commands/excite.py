@@ -9,9 +9,25 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tecctl.commands.common import (
-    AddressOpt, BaudOpt, ChannelOpt, CurrentLimitOpt, DriverOpt, InterfaceOpt, JsonOpt, ModuleOpt,
-    PortOpt, PresetOpt, RealtimeOpt, TcMaxOpt, TcMinOpt, TimeoutOpt, driver_options, err_console,
-    error_edge, out_console, print_json,
+    AddressOpt,
+    BaudOpt,
+    ChannelOpt,
+    CurrentLimitOpt,
+    DriverOpt,
+    InterfaceOpt,
+    JsonOpt,
+    ModuleOpt,
+    PortOpt,
+    PresetOpt,
+    RealtimeOpt,
+    TcMaxOpt,
+    TcMinOpt,
+    TimeoutOpt,
+    driver_options,
+    err_console,
+    error_edge,
+    out_console,
+    print_json,
 )
 from tecctl.errors import LimitTrip, TecctlError
 

@@ -78,7 +78,7 @@ def compute_metrics(t: np.ndarray, tc: np.ndarray, scenario: Scenario, ss_window
         out["settling_mean_s"] = float(np.mean(settles)) if not any(map(math.isnan, settles)) else math.nan
         out["overshoot_mk"] = 1e3 * max(overs)
     if scenario.disturbances:
-        events = scenario.events() + [scenario.duration]
+        events = [*scenario.events(), scenario.duration]
         peaks, recs = [], []
         for d in scenario.disturbances:
             nxt = min(ev for ev in events if ev > d.start)

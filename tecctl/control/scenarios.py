@@ -15,6 +15,7 @@ A scenario file (built-ins in ``profiles/scenarios/``; any path works)::
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -92,7 +93,7 @@ def parse_scenario(doc: dict[str, Any], source: str) -> Scenario:
                           ) from None
     if not setpoints or setpoints[0][0] != 0.0:
         raise ConfigError(f"{source}: the first setpoint must be at t = 0")
-    if any(b[0] <= a[0] for a, b in zip(setpoints, setpoints[1:], strict=False)):
+    if any(b[0] <= a[0] for a, b in itertools.pairwise(setpoints)):
         raise ConfigError(f"{source}: setpoint times must increase")
     if duration <= 0:
         raise ConfigError(f"{source}: duration must be positive")

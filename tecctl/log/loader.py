@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,8 +39,7 @@ class SweepLog:
         run = self.data["run"].astype(int)
         cuts = np.flatnonzero(np.diff(run)) + 1
         bounds = [0, *cuts.tolist(), len(run)]
-        return [{k: v[a:b] for k, v in self.data.items()} for a, b in zip(bounds[:-1], bounds[1:],
-                                                                          strict=True)]
+        return [{k: v[a:b] for k, v in self.data.items()} for a, b in itertools.pairwise(bounds)]
 
 
 def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
