@@ -45,7 +45,8 @@ def get_driver_class(name: str) -> type[Any]:
     except ImportError as exc:
         raise DriverNotAvailable(f"driver {name!r} cannot be loaded: {exc}") from exc
     try:
-        return getattr(module, cls_name)  # type: ignore[no-any-return]
+        cls: type[Any] = getattr(module, cls_name)
+        return cls
     except AttributeError:
         raise DriverNotAvailable(f"driver {name!r}: {module_name} has no {cls_name}") from None
 

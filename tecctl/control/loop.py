@@ -141,6 +141,7 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     res = LoopResult(t_arr, meas, truth[:, 0] if has_truth else None,
                      truth[:, 1] if has_truth else None, truth[:, 2] if has_truth else None,
                      sp, cur, uff, ufb, jit, comp, overruns)
-    res.metrics = compute_metrics(t_arr, res.tc_true if has_truth else meas, scenario)
+    scored = res.tc_true if res.tc_true is not None else meas
+    res.metrics = compute_metrics(t_arr, scored, scenario)
     res.metrics["scored_on"] = "true Tc (simulator)" if has_truth else "measured Tc"
     return res

@@ -139,8 +139,9 @@ def time_constants(p: PlantParams, current: float = 0.0) -> np.ndarray:
     for k in range(3):
         d = np.zeros(3)
         d[k] = eps
-        fp = np.array(rhs(*(x0 + d), current, p.q_laser, p.t_amb))
-        fm = np.array(rhs(*(x0 - d), current, p.q_laser, p.t_amb))
+        xp, xm = x0 + d, x0 - d
+        fp = np.array(rhs(xp[0], xp[1], xp[2], current, p.q_laser, p.t_amb))
+        fm = np.array(rhs(xm[0], xm[1], xm[2], current, p.q_laser, p.t_amb))
         jac[:, k] = (fp - fm) / (2 * eps)
     ev = np.linalg.eigvals(jac)
     return np.sort(-1.0 / ev.real)
