@@ -241,9 +241,10 @@ def build_profile(doc: dict[str, Any], source: str, seed: int | None = None,
             raise ConfigError(f"{source}: every run needs a numeric duration") from None
         init = spec.pop("initial_tc", None)
         if duration is not None:
-            if total >= duration:
+            remaining = duration - total
+            if runs and remaining < 2 * period:  # nothing left worth a run (or a rounding sliver)
                 break
-            dur = min(dur, duration - total)
+            dur = min(dur, remaining)
         if dur < 2 * period:
             raise ConfigError(f"{source}: run duration {dur} s is shorter than two samples")
         n = round(dur / period)

@@ -29,7 +29,7 @@ from tecctl.commands.common import (
     out_console,
     print_json,
 )
-from tecctl.errors import LimitTrip, TecctlError
+from tecctl.errors import ConfigError, LimitTrip, TecctlError
 
 
 def excite(
@@ -69,7 +69,10 @@ def excite(
     with error_edge():
         if duration is not None and duration <= 0:
             raise typer.BadParameter("--duration must be positive")
-        limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+        try:
+            limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+        except ValueError as exc:
+            raise ConfigError(f"invalid safety limits: {exc}") from None
         prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
         cls = get_driver_class(driver)
         opts = driver_options(cls, {

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,13 +65,18 @@ def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
         period = float(meta["sample_period_s"])
     except (KeyError, TypeError, ValueError):
         raise LogError(f"{meta_path}: missing or invalid sample_period_s") from None
+    if not (math.isfinite(period) and period > 0):
+        raise LogError(f"{meta_path}: sample_period_s must be a positive number of seconds, "
+                       f"got {period}")
     with csv_path.open() as f:
         header = f.readline().strip().split(",")
     missing = [c for c in BASE_COLUMNS if c not in header]
     if missing:
         raise LogError(f"{csv_path}: missing columns {', '.join(missing)}")
     try:
-        raw = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
+        with warnings.catch_warnings():  # an empty file is reported below, not as a numpy warning
+            warnings.simplefilter("ignore", UserWarning)
+            raw = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
     except ValueError as exc:
         raise LogError(f"{csv_path}: malformed row ({exc})") from None
     if raw.size == 0:

@@ -1,0 +1,27 @@
+"""Shared fixtures: a pinned, colourless terminal and a clean ``TECCTL_*`` environment, so the CLI
+renders the same on every machine and no user setting leaks into a test."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+TERMINAL = {"COLUMNS": "120", "LINES": "40", "TERM": "dumb", "NO_COLOR": "1"}
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # tecctl's rich consoles are created when tecctl.commands is first imported, i.e. while the
+    # test modules are collected, before any fixture runs: pin their width for the session here.
+    os.environ.update(TERMINAL)
+    os.environ.pop("FORCE_COLOR", None)
+
+
+@pytest.fixture(autouse=True)
+def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    for key in list(os.environ):
+        if key.startswith("TECCTL_"):
+            monkeypatch.delenv(key, raising=False)
+    for key, value in TERMINAL.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.delenv("FORCE_COLOR", raising=False)
