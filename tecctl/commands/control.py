@@ -31,7 +31,7 @@ from tecctl.commands.common import (
     out_console,
     print_json,
 )
-from tecctl.errors import ConfigError, TecctlError
+from tecctl.errors import ConfigError, LimitTrip, TecctlError
 
 
 def _fmt(v: Any) -> str:
@@ -141,6 +141,9 @@ def control(
                     res = run_closed_loop(drv, ctrl, scen, writer=writer, progress=show,
                                           preroll_s=0.0 if cls.simulated else preroll)
                 complete, reason = True, "completed"
+            except LimitTrip as exc:
+                reason = f"limit trip: {exc}"
+                raise
             except TecctlError as exc:
                 reason = f"{type(exc).__name__}: {exc}"
                 raise

@@ -159,25 +159,42 @@ class SurrogateInverter:
         return u
 
 
-@dataclass
 class ReferenceModel:
-    """The desired dT/dt the feedforward asks the surrogate for: a first-order approach to the
-    setpoint with time constant ``tau_s``, rate-limited to ``max_rate_ks``::
+    """The reference trajectory the hybrid controller follows and asks the surrogate to realise.
 
-        dT*/dt = clip((r − T) / tau_s, −max_rate, +max_rate)
+    The setpoint r is shaped into a trajectory r_f by a first-order filter with time constant
+    ``tau_s``, its rate limited to ``max_rate_ks``; the desired rate handed to the inversion is
+    the trajectory's own slope plus a gentle pull of the measurement onto it::
 
-    At the setpoint it asks for 0 K/s, i.e. the holding current; on a step it asks for the
-    fastest approach the time constant and rate limit allow. Defaults: 2 s, 1 K/s."""
+        dr_f/dt = clip((r − r_f) / tau_s, −max_rate, +max_rate)
+        dT*/dt  = dr_f/dt + (r_f − T) / tau_track_s
 
-    tau_s: float = 2.0
-    max_rate_ks: float = 1.0
+    The PID and the blend then act on the trajectory error r_f − T (a two-degree-of-freedom
+    design): the feedforward carries the planned transient, the PID only what the model misses.
+    At rest the desired rate is 0 K/s, i.e. the surrogate's holding current. Defaults: 0.5 s,
+    2 K/s, 0.3 s (chosen on the paper preset with an oracle model: faster pulls than 0.3 s
+    amplify the 2 mK sensor noise through the inversion).
+    """
 
-    def desired_rate(self, setpoint: float, temp: float) -> float:
-        return float(np.clip((setpoint - temp) / self.tau_s, -self.max_rate_ks, self.max_rate_ks))
+    def __init__(self, tau_s: float = 0.5, max_rate_ks: float = 2.0, tau_track_s: float = 0.3
+                 ) -> None:
+        self.tau_s = tau_s
+        self.max_rate_ks = max_rate_ks
+        self.tau_track_s = tau_track_s
+        self.r_f = 0.0
+
+    def reset(self, temp: float) -> None:
+        self.r_f = temp
+
+    def update(self, setpoint: float, temp: float, dt: float) -> tuple[float, float]:
+        """Advance the trajectory by ``dt``; returns (r_f, desired dT/dt)."""
+        rate = min(max((setpoint - self.r_f) / self.tau_s, -self.max_rate_ks), self.max_rate_ks)
+        self.r_f += rate * dt
+        return self.r_f, rate + (self.r_f - temp) / self.tau_track_s
 
 
 class HybridController(Controller):
-    """u = a_ff·u_ff + a_fb·u_fb (paper section 3.3)."""
+    """u = a_ff·u_ff + a_fb·u_fb (paper section 3.3), on the trajectory of :class:`ReferenceModel`."""
 
     def __init__(self, model: RawModel, name: str, gains: Gains | None = None, lag_s: float = 0.5,
                  dt: float = 0.01, reference: ReferenceModel | None = None) -> None:
@@ -194,6 +211,7 @@ class HybridController(Controller):
     def reset(self, measurement: float, current: float) -> None:
         self.pid.reset(current)
         self.history.reset(measurement, current)
+        self.reference.reset(measurement)
         self.inverter.last_u = current
         self.t = 0.0
 
@@ -202,12 +220,12 @@ class HybridController(Controller):
         # current that produced this measurement's trend.
         self.history.push(measurement, current)
         self.t += dt
-        target = self.reference.desired_rate(setpoint, measurement)
+        r_f, target = self.reference.update(setpoint, measurement, dt)
         u_ff = self.inverter.solve(target, self.t, measurement, self.history.lagged())
-        u_fb = float(self.pid.update(setpoint, measurement, dt))
-        a_ff, a_fb = blend_weights(abs(setpoint - measurement))
+        u_fb = float(self.pid.update(r_f, measurement, dt))
+        a_ff, a_fb = blend_weights(abs(r_f - measurement))
         u = float(np.clip(a_ff * u_ff + a_fb * u_fb, -self.limit_a, self.limit_a))
-        self.last = {"u_ff": u_ff, "u_fb": u_fb, "alpha_ff": a_ff}
+        self.last = {"u_ff": u_ff, "u_fb": u_fb, "alpha_ff": a_ff, "r_f": r_f}
         return u
 
 

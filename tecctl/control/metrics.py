@@ -4,11 +4,13 @@ All are computed on the error e(t) = T_c(t) − r(t) of the *true* cold-side tem
 simulator provides it (that is the laser's temperature), else of the measured one; the report
 says which. Units: mK and s.
 
-- ``ss_error_mk``: mean |e| over the last ``ss_window`` seconds before each setpoint change and
-  before the end, averaged over those windows.
+- ``ss_error_mk``: mean |e| over the last ``ss_window`` seconds of each setpoint segment after
+  the first (i.e. before the next change, or the end), averaged over those windows. The first
+  segment is left out: every run starts settled there. Without setpoint changes: the final window.
 - ``stability_mk``: peak-to-peak of e over the same windows (largest of them).
 - ``settling_s``: after the last setpoint change, the time until |e| enters and then stays within
-  ±10 mK (the 100 GHz DWDM budget) to the end; NaN if it never does. ``settling_2pct_s``: the
+  ±10 mK (the 100 GHz DWDM budget) to the end; NaN if the record does not end with at least
+  2 s inside the band. ``settling_2pct_s``: the
   same with a band of 2 % of that step's size. For multi-step scenarios, ``settling_mean_s`` is
   the mean over every setpoint change, each measured until the next change.
 - ``rmse_mk``: RMS of e over the whole run, transients included.
@@ -32,13 +34,18 @@ from tecctl.control.scenarios import Scenario
 BAND_K = 0.010  # the ±10 mK DWDM budget
 
 
+MIN_HOLD_S = 2.0  # a record must end with this long inside the band to count as settled
+
+
 def _settle(t: np.ndarray, e: np.ndarray, band: float) -> float:
-    """Time from t[0] until |e| stays within ``band`` to the end of the window."""
+    """Time from t[0] until |e| stays within ``band`` to the end of the window; NaN when the
+    window does not end with at least MIN_HOLD_S inside the band (a momentary crossing at the end
+    of a record is not settling)."""
     outside = np.flatnonzero(np.abs(e) > band)
     if outside.size == 0:
         return 0.0
     last = outside[-1]
-    if last == len(e) - 1:
+    if last == len(e) - 1 or t[-1] - t[last + 1] < MIN_HOLD_S:
         return math.nan
     return float(t[last + 1] - t[0])
 
@@ -49,7 +56,7 @@ def compute_metrics(t: np.ndarray, tc: np.ndarray, scenario: Scenario, ss_window
     r = scenario.setpoint_array(t)
     e = tc - r
     changes = [(ts, v) for ts, v in scenario.setpoints[1:]]
-    ends = [ts for ts, _ in changes] + [scenario.duration]
+    ends = [ts for ts, _ in changes[1:]] + [scenario.duration]
     ss_err, stab = [], []
     for end in ends:
         m = (t >= end - ss_window) & (t < end)

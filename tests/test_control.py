@@ -1,0 +1,193 @@
+"""Closed-loop pieces: metrics on signals with known answers, scenarios, the blend, the
+feedforward inversion, and the loop's safety on every way out."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tecctl.cli import app
+from tecctl.control.controllers import (
+    HybridController,
+    LagHistory,
+    PidController,
+    ReferenceModel,
+    SurrogateInverter,
+    blend_weights,
+    make_controller,
+)
+from tecctl.control.loop import run_closed_loop
+from tecctl.control.metrics import compute_metrics
+from tecctl.control.scenarios import Scenario, load_scenario, parse_scenario
+from tecctl.errors import ConfigError, LimitTrip
+from tecctl.log import load_log
+from tecctl.plant.onenode import OneNodeParams, onenode_dtdt
+from tecctl_drivers.base import Limits
+from tecctl_drivers.sim import SimDriver
+
+runner = CliRunner()
+
+
+def _step_scenario() -> Scenario:
+    return Scenario("s", "", 20.0, 25.0, [(0.0, 25.0), (5.0, 27.0)])
+
+
+def test_metrics_of_an_exponential_approach() -> None:
+    sc = _step_scenario()
+    t = np.arange(0, 20, 0.01)
+    tau = 1.0
+    tc = np.where(t < 5, 25.0, 27.0 - 2.0 * np.exp(-(t - 5) / tau))
+    m = compute_metrics(t, tc, sc)
+    # |e| = 2 exp(-t/tau) <= 0.010 K  ->  t = tau ln(200)
+    assert m["settling_s"] == pytest.approx(math.log(200.0), abs=0.02)
+    assert m["settling_2pct_s"] == pytest.approx(math.log(2 / 0.04), abs=0.02)
+    assert m["overshoot_mk"] == 0.0
+    # mean of 2 exp(-(t-5)) over the last 10 s, t in [10, 20)
+    assert m["ss_error_mk"] == pytest.approx(1e3 * 2 * (math.exp(-5) - math.exp(-15)) / 10, rel=0.01)
+    expected_rmse = math.sqrt(np.mean(np.where(t < 5, 0.0, 4 * np.exp(-2 * (t - 5) / tau))))
+    assert m["rmse_mk"] == pytest.approx(1e3 * expected_rmse, rel=1e-6)
+
+
+def test_overshoot_stability_and_unsettled() -> None:
+    sc = _step_scenario()
+    t = np.arange(0, 20, 0.01)
+    tc = np.where(t < 5, 25.0, 27.0 + 0.05 * np.sin(2 * np.pi * 0.5 * (t - 5)))
+    m = compute_metrics(t, tc, sc)
+    assert m["overshoot_mk"] == pytest.approx(50.0, abs=0.1)
+    assert m["stability_mk"] == pytest.approx(100.0, abs=0.5)
+    assert math.isnan(m["settling_s"])
+
+
+def test_disturbance_peak_and_recovery() -> None:
+    doc = {"duration": 40.0, "setpoints": [[0.0, 25.0]],
+           "disturbances": [{"kind": "current", "start": 10.0, "duration": 1.0, "amplitude": 0.4}]}
+    sc = parse_scenario(doc, "inline")
+    t = np.arange(0, 40, 0.01)
+    e = np.where(t >= 10, 0.1 * np.exp(-(t - 10) / 2.0), 0.0)
+    m = compute_metrics(t, 25.0 + e, sc)
+    assert m["peak_dev_mk"] == pytest.approx(100.0, abs=0.1)
+    assert m["recovery_s"] == pytest.approx(2.0 * math.log(10.0), abs=0.02)
+
+
+def test_builtin_scenarios_and_bad_ones(tmp_path) -> None:
+    for name in ("step", "tracking", "disturbance", "laser-bias-step"):
+        sc = load_scenario(name)
+        assert sc.duration > 0 and sc.setpoints[0][0] == 0.0
+    assert [v for _, v in load_scenario("tracking").setpoints] == [25, 27, 24, 26, 25]
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration = [")
+    with pytest.raises(ConfigError, match="malformed TOML"):
+        load_scenario(str(bad))
+    with pytest.raises(ConfigError, match="first setpoint"):
+        parse_scenario({"duration": 5, "setpoints": [[1.0, 25.0]]}, "x")
+    with pytest.raises(ConfigError, match="unknown scenario"):
+        load_scenario("no-such-scenario")
+
+
+def test_blend_schedule() -> None:
+    assert blend_weights(2.0) == pytest.approx((0.2, 0.8))
+    assert blend_weights(0.01) == pytest.approx((0.8, 0.2))
+    a_ff, a_fb = blend_weights(0.525)
+    assert a_ff + a_fb == pytest.approx(1.0) and a_ff == pytest.approx(0.5)
+
+
+def test_lag_history_indexes_half_and_one_second_back() -> None:
+    h = LagHistory(0.5, 0.01)
+    h.reset(0.0, 0.0)
+    for k in range(1, 201):
+        h.push(float(k), -float(k))
+    t1, u1, t2, u2 = h.lagged()
+    assert (t1, u1, t2, u2) == (150.0, -150.0, 100.0, -100.0)
+
+
+def test_inverter_finds_the_current_of_a_known_model() -> None:
+    p = OneNodeParams(a=0.02, r=0.5, q=0.3, k=0.1, t_amb=25.0)
+
+    def model(rows: np.ndarray) -> np.ndarray:
+        return onenode_dtdt(p, rows[:, 1], rows[:, 2])
+
+    inv = SurrogateInverter(model, 1.5)
+    for target in (-2.0, 0.0, 1.5):
+        u = inv.solve(target, 0.0, 26.0, (26.0, 0.0, 26.0, 0.0))
+        assert onenode_dtdt(p, 26.0, u) == pytest.approx(target, abs=2e-3)
+    # unreachable target saturates at the bound closest to it
+    assert inv.solve(1e3, 0.0, 26.0, (26.0, 0.0, 26.0, 0.0)) == pytest.approx(1.5)
+
+
+def test_hybrid_with_an_oracle_model_rejects_disturbances_faster_than_pid() -> None:
+    """With a perfect surrogate (the plant's own instantaneous dT_c/dt, hidden nodes included) the
+    feedforward sees the pulse in the current readback at once: recovery must beat the PID's."""
+    sc = load_scenario("disturbance")
+    out = {}
+    for name in ("pid", "oracle+pid"):
+        d = SimDriver(preset="paper", module="SN0001", seed=2)
+
+        def oracle(rows: np.ndarray, d: SimDriver = d) -> np.ndarray:
+            s = d.plant.state
+            return np.array([d.plant._rhs(s.tc, s.tm, s.th, u, d.plant.q_laser, d.plant.t_amb)[0]
+                             for u in rows[:, 2]])
+
+        ctrl = PidController() if name == "pid" else HybridController(oracle, name)
+        with d:
+            out[name] = run_closed_loop(d, ctrl, sc).metrics
+        assert not d.output_enabled
+    assert out["oracle+pid"]["recovery_s"] < 0.5 * out["pid"]["recovery_s"]
+    assert out["oracle+pid"]["rmse_mk"] < out["pid"]["rmse_mk"] * 1.5
+
+
+def test_reference_trajectory_follows_the_setpoint() -> None:
+    ref = ReferenceModel(tau_s=0.5, max_rate_ks=2.0, tau_track_s=0.3)
+    ref.reset(25.0)
+    r_f, rate = ref.update(27.0, 25.0, 0.01)
+    assert rate == pytest.approx(2.0 + (r_f - 25.0) / 0.3)  # rate-limited at first
+    for _ in range(1000):
+        r_f, rate = ref.update(27.0, r_f, 0.01)
+    assert r_f == pytest.approx(27.0, abs=1e-6) and abs(rate) < 1e-5
+
+
+def test_make_controller_errors() -> None:
+    with pytest.raises(ConfigError, match="needs a PINN model"):
+        make_controller("pinn+pid")
+    with pytest.raises(ConfigError, match="unknown controller"):
+        make_controller("fuzzy")
+
+
+def test_limit_trip_in_the_loop_disables_the_output() -> None:
+    drv = SimDriver(preset="paper", limits=Limits(tc_max_c=26.0))
+    with pytest.raises(LimitTrip), drv:
+        run_closed_loop(drv, PidController(), load_scenario("step"))
+    assert not drv.output_enabled and drv.applied_current() == 0.0
+
+
+def test_control_cli_compare_json_and_log(tmp_path) -> None:
+    res = runner.invoke(app, ["control", "--compare", "pid,is-pid", "-s", "step", "--module",
+                              "SN0002", "--json", "--log", str(tmp_path / "log")])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert set(data["controllers"]) == {"pid", "is-pid"}
+    for row in data["controllers"].values():
+        assert row["settling_s"] > 0 and row["rmse_mk"] > 0
+    log = load_log(tmp_path / "log" / "pid")
+    assert log.meta["kind"] == "control" and "setpoint_c" in log.data
+    assert log.n_samples == round(load_scenario("step").duration / 0.01)
+
+
+def test_control_cli_bad_input(tmp_path) -> None:
+    res = runner.invoke(app, ["control", "-c", "pinn+pid"])
+    assert res.exit_code != 0 and "need --model" in res.output
+    res = runner.invoke(app, ["control", "-c", "pid", "-s", "nope"])
+    assert res.exit_code != 0 and "unknown scenario" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_control_cli_trip_keeps_the_log(tmp_path) -> None:
+    res = runner.invoke(app, ["control", "-c", "pid", "-s", "step", "--tc-max", "26.5",
+                              "--log", str(tmp_path / "trip")])
+    assert res.exit_code == 4 and "outside the window" in res.output
+    log = load_log(tmp_path / "trip", allow_incomplete=True)
+    assert not log.meta["complete"] and "limit trip" in log.meta["end_reason"].lower()
+    assert log.n_samples > 100
