@@ -8,6 +8,7 @@ import typer
 from tecctl import __version__
 from tecctl.commands import control as _control
 from tecctl.commands import excite as _excite
+from tecctl.commands import fit as _fit
 from tecctl.commands import info as _info
 
 app = typer.Typer(
@@ -33,6 +34,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 
 app.command()(_excite.excite)
+app.command()(_fit.fit)
 app.command()(_control.control)
 app.command()(_info.drivers)
 app.command()(_info.profiles)

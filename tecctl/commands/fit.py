@@ -1,0 +1,122 @@
+"""``tecctl fit``: fit a module's surrogate (the paper's PINN / PhysFeat / NN) on a data budget."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from tecctl.commands.common import JsonOpt, err_console, error_edge, out_console, print_json
+from tecctl.errors import ConfigError
+
+MODEL_CHOICES = ("pinn", "physfeat", "nn", "both")
+
+
+def fit(
+    log: Annotated[Path, typer.Argument(help="Sweep log directory written by `tecctl excite`.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Model directory to write.")],
+    budget: Annotated[str, typer.Option(
+        "--budget", "-b", help="Training budget: a percentage of the training pool (3%) or a "
+                               "sample count (293).")] = "100%",
+    model: Annotated[str, typer.Option(
+        "--model", help="pinn, physfeat, nn, or both (pinn and nn into OUT/pinn and OUT/nn).")
+                     ] = "pinn",
+    seed: Annotated[int, typer.Option(help="Seed of the budget draw and the weights.")] = 0,
+    max_epochs: Annotated[int, typer.Option(help="Epoch cap (the paper's 1000).")] = 1000,
+    threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 2,
+    plots: Annotated[Path | None, typer.Option(
+        help="Write the scatter (Fig. 2) and correction (Fig. 4) PNGs here.")] = None,
+    no_lags: Annotated[bool, typer.Option(
+        "--no-lags", help="Ablation: drop the lagged inputs (paper section 5.3).")] = False,
+    u_decimation: Annotated[str, typer.Option(
+        help="How u is decimated: mean (over the held 0.5 s period) or point (the instant).")
+                            ] = "mean",
+    force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Fit the surrogate dT/dt = f_physics(T, u) + g(x) of one module on a data budget.
+
+    The sweep is decimated to 0.5 s, lagged (Δ = 0.5 s) and split 80/20 with a fixed seed; the
+    validation 20 % is never used for fitting. Metrics are on that validation set.
+    """
+    with error_edge():
+        if model not in MODEL_CHOICES:
+            raise ConfigError(f"--model {model!r}: choose one of {', '.join(MODEL_CHOICES)}")
+        if max_epochs < 1:
+            raise ConfigError("--max-epochs must be at least 1")
+        if threads < 1:
+            raise ConfigError("--threads must be at least 1")
+        from tecctl.log import load_log
+        from tecctl.surrogate.artifact import prepare_out
+        from tecctl.surrogate.features import build_dataset, parse_budget, train_val_split
+
+        ds = build_dataset(load_log(log), u_mode=u_decimation)
+        parse_budget(budget, len(train_val_split(ds.n)[0]))  # fail fast, before touching --out
+        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
+            raise ConfigError(f"output {out} exists and is not empty (use --force to overwrite)")
+
+        from tecctl.surrogate.artifact import save_model
+        from tecctl.surrogate.infer import NumpySurrogate
+        from tecctl.surrogate.train import TrainConfig, fit_surrogate
+
+        variants = ["pinn", "nn"] if model == "both" else [model]
+        prepare_out(out, force)
+        cfg = TrainConfig(max_epochs=max_epochs)
+        results: dict[str, Any] = {}
+        for v in variants:
+            dest = out / v if model == "both" else out
+            with Progress(TextColumn(f"[bold]fit {v}[/]"), BarColumn(),
+                          TextColumn("epoch {task.completed}/{task.total}"),
+                          TextColumn("{task.description}"), TimeElapsedColumn(),
+                          console=err_console, transient=json_out,
+                          disable=not err_console.is_terminal and json_out) as bar:
+                task = bar.add_task("", total=max_epochs)
+
+                def show(epoch: int, total: int, mon: float, best: float) -> None:
+                    bar.update(task, completed=epoch,  # noqa: B023 (called inside this loop)
+                               description=f"monitor loss {mon:.3e} (best {best:.3e})")
+
+                res = fit_surrogate(ds, v, budget, seed=seed, lags=not no_lags, config=cfg,
+                                    progress=show, threads=threads)
+                bar.update(task, completed=max_epochs)
+            save_model(res, dest, force=True)
+            written: list[str] = []
+            if plots is not None:
+                from tecctl.surrogate.plots import fit_plots
+
+                written = [str(p) for p in fit_plots(res, ds, NumpySurrogate.load(dest), plots)]
+            results[v] = {"path": str(dest), "variant": v, "features": res.features,
+                          "parameters": res.history["parameters"], "budget": res.budget,
+                          "epochs": res.history["epochs"], "best_epoch": res.history["best_epoch"],
+                          "metrics": res.metrics, "plots": written}
+        summary = {"log": str(log), "out": str(out), "module": ds.source.get("module"),
+                   "seed": seed, "lags": not no_lags, "models": results}
+        if json_out:
+            print_json(summary)
+            return
+        _table(results, ds.y_true is not None)
+
+
+def _table(results: dict[str, Any], truth: bool) -> None:
+    t = Table(title="validation set")
+    cols = ["model", "N", "MSE", "RMSE (K/s)", "MAE (K/s)", "R²", "|correction|", "physics R²"]
+    if truth:
+        cols += ["R² (noise-free)"]
+    cols += ["epochs", "fit (s)"]
+    for c in cols:
+        t.add_column(c, justify="left" if c == "model" else "right")
+    for v, r in results.items():
+        m = r["metrics"]
+        row = [v, str(r["budget"]["n"]), f"{m['mse']:.4f}", f"{m['rmse_ks']:.4f}",
+               f"{m['mae_ks']:.4f}", f"{m['r2']:.4f}", f"{m['mean_abs_correction_ks']:.3f}",
+               f"{m['physics_r2']:.4f}"]
+        if truth:
+            row.append(f"{m['r2_true']:.4f}")
+        row += [str(r["epochs"]), f"{m['fit_time_s']:.1f}"]
+        t.add_row(*row)
+    out_console.print(t)
+    for v, r in results.items():
+        out_console.print(f"wrote {v} model to {r['path']}")

@@ -1,0 +1,95 @@
+"""numpy-only forward pass of a saved surrogate (for the 100 Hz control loop).
+
+No torch import: the weights come from the safetensors file through its numpy reader. Every
+method is vectorised over a batch (arrays broadcast), so a bisection over candidate currents can
+evaluate all candidates in one call::
+
+    s = NumpySurrogate.load("models/SN0001")
+    dtdt = s.dtdt(t=0.0, T=25.0, u=np.linspace(-1.5, 1.5, 31), T_lag1=25.0, u_lag1=0.0,
+                  T_lag2=25.0, u_lag2=0.0)
+
+Inputs follow the training rows (``meta["u_mode"]``, default ``mean``): T values are readings at
+t, t−0.5 s, t−1 s; u is the mean current over the 0.5 s period starting at t (the candidate
+current to hold), u_lag1 / u_lag2 the mean currents over [t−0.5, t) and [t−1, t−0.5).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tecctl.plant.onenode import OneNodeParams, onenode_dtdt
+from tecctl.surrogate.artifact import LAYERS, Artifact, load_model
+from tecctl.surrogate.features import COLUMNS, compute_features
+
+
+class NumpySurrogate:
+    def __init__(self, art: Artifact) -> None:
+        self.meta = art.meta
+        self.path = art.path
+        self.variant = art.variant
+        self.features = art.features
+        self.t_amb = float(art.meta["t_amb"])
+        norm = art.meta["normalisation"]
+        self._mean = np.asarray(norm["mean"], dtype=float)
+        self._std = np.asarray(norm["std"], dtype=float)
+        self._w = {k: np.ascontiguousarray(art.arrays[f"{k}.weight"].astype(float).T)
+                   for k in LAYERS}
+        self._b = {k: art.arrays[f"{k}.bias"].astype(float) for k in LAYERS}
+        phys = art.meta.get("physics")
+        self.physics = OneNodeParams.from_dict(phys) if phys is not None else None
+
+    @classmethod
+    def load(cls, path: str | Path, expect_features: list[str] | None = None) -> NumpySurrogate:
+        return cls(load_model(path, expect_features))
+
+    def correction(self, x_raw: np.ndarray) -> np.ndarray:
+        """g(x) for raw (un-normalised) feature rows of shape (..., d)."""
+        w, b = self._w, self._b
+        z = (np.asarray(x_raw, dtype=float) - self._mean) / self._std
+        h = np.tanh(z @ w["inp"] + b["inp"])
+        h = h + np.tanh(np.tanh(h @ w["b1a"] + b["b1a"]) @ w["b1b"] + b["b1b"])
+        h = h + np.tanh(np.tanh(h @ w["b2a"] + b["b2a"]) @ w["b2b"] + b["b2b"])
+        h = np.tanh(h @ w["mid"] + b["mid"])
+        return (h @ w["out"] + b["out"])[..., 0]
+
+    def base(self, T: Any, u: Any) -> np.ndarray:
+        if self.physics is None:
+            return np.zeros(np.broadcast(np.asarray(T), np.asarray(u)).shape)
+        return np.asarray(onenode_dtdt(self.physics, np.asarray(T, dtype=float),
+                                       np.asarray(u, dtype=float)))
+
+    def predict(self, cols: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(dT/dt, correction) in K/s for row columns t, T, u, T_lag1, u_lag1, T_lag2, u_lag2
+        (arrays or scalars, broadcast; the lagged ones only if the model uses lags)."""
+        x = compute_features(self.features, cols, self.t_amb)
+        g = self.correction(x)
+        T = np.broadcast_to(np.asarray(cols["T"], dtype=float), g.shape)
+        u = np.broadcast_to(np.asarray(cols["u"], dtype=float), g.shape)
+        return self.base(T, u) + g, g
+
+    @property
+    def lag_s(self) -> float:
+        return float(self.meta["lag_s"])
+
+    def predict_raw(self, rows: np.ndarray) -> np.ndarray:
+        """dT/dt for raw rows [t, T, u, T_lag1, u_lag1, T_lag2, u_lag2] of shape (n, 7)."""
+        r = np.asarray(rows, dtype=float)
+        return self.predict({k: r[..., j] for j, k in enumerate(COLUMNS)})[0]
+
+    def dtdt(self, t: Any, T: Any, u: Any, T_lag1: Any = None, u_lag1: Any = None,
+             T_lag2: Any = None, u_lag2: Any = None) -> np.ndarray:
+        cols = {"t": t, "T": T, "u": u}
+        for k, v in (("T_lag1", T_lag1), ("u_lag1", u_lag1), ("T_lag2", T_lag2),
+                     ("u_lag2", u_lag2)):
+            if v is not None:
+                cols[k] = v
+        return self.predict(cols)[0]
+
+
+def load_predictor(path: str | Path, expect_features: list[str] | None = None) -> NumpySurrogate:
+    """A saved model's numpy predictor (``.variant``, ``.lag_s``, ``.predict_raw``)."""
+    return NumpySurrogate.load(path, expect_features)
