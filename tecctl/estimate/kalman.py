@@ -1,0 +1,356 @@
+"""Kalman estimators of the hidden nodes over an identified three-node model.
+
+State ``x = [Tc, Tm, Th, q_dist]`` (°C, °C, °C, W): the three node temperatures and a slowly
+varying heat-load disturbance on the cold node (a random walk added to the model's ``q_laser``),
+which removes the steady-state offset a wrong heat load or ambient would leave. Measurement:
+``Tc``. Input: the TEC current (A, positive heats the cold side) held over the last period.
+
+Both filters share the model (one RK4 step of :func:`tecctl.plant.threenode.make_rhs` per call,
+on Python floats) and the noise model:
+
+* measurement noise ``meas_std_k`` = 2 mK (the simulator's sensor; never zero);
+* process noise as continuous white-noise intensities, ``Q = diag(q^2) * dt``:
+  ``q_temp_k`` = (1e-3, 1e-3, 1e-3) K/sqrt(s) on the node temperatures (model error) and
+  ``q_dist_w`` = 3e-3 W/sqrt(s) on the heat-load random walk;
+* initial covariance ``P0 = diag(2 mK, 0.3 K, 0.3 K, 0.02 W)^2``.
+
+``UkfEstimator`` is filterpy's :class:`UnscentedKalmanFilter` with :class:`MerweScaledSigmaPoints`
+(filterpy pinned at 2.0.0; its UKF re-draws the sigma points after ``predict``). The sigma-point
+propagation loops over plain floats and the cross-covariance is vectorised (filterpy loops with
+``np.outer``), which is where its time goes. ``EkfEstimator`` is filterpy's
+:class:`ExtendedKalmanFilter` with the state propagated by the same RK4 step and ``F`` the
+finite-difference Jacobian of that step, re-linearised every step. After every predict and update
+``P`` is symmetrised and floored by ``eps * I`` so it stays symmetric positive definite.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman import unscented_transform as _ut
+
+from tecctl.plant.params import PlantParams
+from tecctl.plant.threenode import make_rhs
+
+DEFAULT_MEAS_STD_K = 0.002
+DEFAULT_Q_TEMP_K = (1e-3, 1e-3, 1e-3)  # K/sqrt(s)
+DEFAULT_Q_DIST_W = 3e-3  # W/sqrt(s)
+DEFAULT_P0_STD = (0.002, 0.3, 0.3, 0.02)
+P_EPS = 1e-12  # floor added to P's diagonal after each step (K^2 / W^2)
+
+Step4 = Callable[[float, float, float, float, float, float], tuple[float, float, float, float]]
+
+
+def make_step4(p: PlantParams) -> Step4:
+    """``f(tc, tm, th, qd, current, dt) -> (tc, tm, th, qd)``: one RK4 step on floats."""
+    rhs = make_rhs(p)
+    q0, ta = float(p.q_laser), float(p.t_amb)
+
+    def f(tc: float, tm: float, th: float, qd: float, i: float, dt: float
+          ) -> tuple[float, float, float, float]:
+        q = q0 + qd
+        h2 = 0.5 * dt
+        a = rhs(tc, tm, th, i, q, ta)
+        b = rhs(tc + h2 * a[0], tm + h2 * a[1], th + h2 * a[2], i, q, ta)
+        c = rhs(tc + h2 * b[0], tm + h2 * b[1], th + h2 * b[2], i, q, ta)
+        d = rhs(tc + dt * c[0], tm + dt * c[1], th + dt * c[2], i, q, ta)
+        h6 = dt / 6.0
+        return (tc + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
+                tm + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
+                th + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]), qd)
+
+    return f
+
+
+def rest_state(p: PlantParams, tc: float) -> tuple[float, float]:
+    """(Tm, Th) at rest with the cold side held at ``tc`` and no current."""
+    g_s = p.g_cm * p.g_mh / (p.g_cm + p.g_mh)
+    th = ((g_s + p.g_ch) * tc + p.g_ha * p.t_amb) / (g_s + p.g_ch + p.g_ha)
+    tm = (p.g_cm * tc + p.g_mh * th) / (p.g_cm + p.g_mh)
+    return float(tm), float(th)
+
+
+def _sym_pd(p: np.ndarray) -> np.ndarray:
+    p = 0.5 * (p + p.T)
+    p[np.diag_indices_from(p)] += P_EPS
+    return p
+
+
+class _Estimator:
+    """Shared configuration and bookkeeping of the two filters."""
+
+    kind = "base"
+
+    def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
+                 q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
+                 q_dist_w: float = DEFAULT_Q_DIST_W,
+                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD) -> None:
+        if meas_std_k <= 0:
+            raise ValueError("meas_std_k must be > 0 (R = 0 makes the filter singular)")
+        self.params = params
+        self.meas_std_k = float(meas_std_k)
+        self.q_psd = np.array([*q_temp_k, q_dist_w], dtype=float) ** 2
+        self.p0 = np.diag(np.asarray(p0_std, dtype=float) ** 2)
+        self._f = make_step4(params)
+        self._R = np.array([[self.meas_std_k**2]])
+
+    def config(self) -> dict[str, Any]:
+        """The estimator's settings (JSON-serialisable)."""
+        q = np.sqrt(self.q_psd)
+        return {"kind": self.kind, "meas_std_k": self.meas_std_k,
+                "q_temp_k_per_sqrt_s": [float(v) for v in q[:3]],
+                "q_dist_w_per_sqrt_s": float(q[3]),
+                "p0_std": [float(v) for v in np.sqrt(np.diag(self.p0))]}
+
+    def _x0(self, tc: float, tm: float | None, th: float | None, q_dist: float) -> np.ndarray:
+        rm, rh = rest_state(self.params, tc)
+        return np.array([tc, rm if tm is None else tm, rh if th is None else th, q_dist])
+
+    # interface implemented by the subclasses
+    @property
+    def x(self) -> np.ndarray:
+        """Posterior state [Tc, Tm, Th, q_dist]."""
+        raise NotImplementedError
+
+    @property
+    def P(self) -> np.ndarray:
+        """Posterior covariance (4 x 4)."""
+        raise NotImplementedError
+
+    def reset(self, tc: float, tm: float | None = None, th: float | None = None,
+              q_dist: float = 0.0) -> None:
+        raise NotImplementedError
+
+    def step(self, tc_meas: float, current: float, dt: float) -> np.ndarray:
+        raise NotImplementedError
+
+    @property
+    def tc(self) -> float:
+        """Filtered cold-side temperature (°C)."""
+        return float(self.x[0])
+
+    @property
+    def tm(self) -> float:
+        return float(self.x[1])
+
+    @property
+    def th(self) -> float:
+        return float(self.x[2])
+
+    @property
+    def q_dist(self) -> float:
+        """Estimated heat-load disturbance (W) on top of the model's ``q_laser``."""
+        return float(self.x[3])
+
+
+class UkfEstimator(_Estimator):
+    """Unscented Kalman filter (filterpy, Merwe scaled sigma points) over the three-node model.
+
+    ``alpha, beta, kappa`` are the Merwe parameters (defaults 0.5, 2, 0: the model is only
+    mildly nonlinear, so spread matters little; a moderate ``alpha`` keeps the weights tame).
+    """
+
+    kind = "ukf"
+
+    def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
+                 q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
+                 q_dist_w: float = DEFAULT_Q_DIST_W,
+                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
+                 alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0) -> None:
+        super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std)
+        pts = MerweScaledSigmaPoints(4, alpha=alpha, beta=beta, kappa=kappa)
+        self.ukf = _FastUKF(dim_x=4, dim_z=1, dt=0.01, hx=_hx, fx=self._fx, points=pts)
+        self.ukf.R = self._R
+        self.reset(float(params.t_amb))
+
+    def _fx(self, s: np.ndarray, dt: float, current: float = 0.0) -> np.ndarray:
+        tc, tm, th, qd = s.tolist()
+        return np.array(self._f(tc, tm, th, qd, current, dt))
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.ukf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.ukf.P
+
+    def reset(self, tc: float, tm: float | None = None, th: float | None = None,
+              q_dist: float = 0.0) -> None:
+        """Start at ``tc`` with the hidden nodes at rest given it unless given."""
+        self.ukf.x = self._x0(tc, tm, th, q_dist)
+        self.ukf.P = self.p0.copy()
+
+    def step(self, tc_meas: float, current: float, dt: float) -> np.ndarray:
+        u = self.ukf
+        u.Q = np.diag(self.q_psd * dt)
+        u.predict(dt=dt, UT=_ut_sym, current=current)
+        u.update(np.array([tc_meas]), UT=_ut_sym)
+        u.P = _sym_pd(u.P)
+        return u.x.copy()
+
+
+def _hx(s: np.ndarray) -> np.ndarray:
+    return s[:1]
+
+
+def _ut_sym(sigmas: np.ndarray, wm: np.ndarray, wc: np.ndarray, noise_cov: Any = None,
+            mean_fn: Any = None, residual_fn: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """filterpy's unscented transform, with the covariance symmetrised and floored."""
+    x, p = _ut(sigmas, wm, wc, noise_cov, mean_fn, residual_fn)
+    return x, _sym_pd(np.atleast_2d(p))
+
+
+class _FastUKF(UnscentedKalmanFilter):
+    """filterpy's UKF with a faster sigma-point loop and a vectorised cross-covariance."""
+
+    def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
+        fx = self.fx if fx is None else fx
+        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = np.array([fx(s, dt, **fx_args) for s in sigmas])
+
+    def cross_variance(self, x: np.ndarray, z: np.ndarray, sigmas_f: np.ndarray,
+                       sigmas_h: np.ndarray) -> np.ndarray:
+        dx = sigmas_f - x
+        dz = sigmas_h - z
+        return np.asarray((dx * self.Wc[:, None]).T @ dz)
+
+
+class EkfEstimator(_Estimator):
+    """Extended Kalman filter (filterpy) re-linearised every step: the state is propagated by the
+    RK4 step and ``F`` is its forward-difference Jacobian at the prior state."""
+
+    kind = "ekf"
+    _H = np.array([[1.0, 0.0, 0.0, 0.0]])
+
+    def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
+                 q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
+                 q_dist_w: float = DEFAULT_Q_DIST_W,
+                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
+                 fd_step: float = 1e-3) -> None:
+        super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std)
+        self.ekf = ExtendedKalmanFilter(dim_x=4, dim_z=1)
+        self.ekf.R = self._R
+        self.fd_step = fd_step
+        self.reset(float(params.t_amb))
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.asarray(self.ekf.x)
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.asarray(self.ekf.P)
+
+    def reset(self, tc: float, tm: float | None = None, th: float | None = None,
+              q_dist: float = 0.0) -> None:
+        self.ekf.x = self._x0(tc, tm, th, q_dist)
+        self.ekf.P = self.p0.copy()
+
+    def _linearise(self, x: list[float], current: float, dt: float
+                   ) -> tuple[tuple[float, ...], np.ndarray]:
+        f, e = self._f, self.fd_step
+        x1 = f(x[0], x[1], x[2], x[3], current, dt)
+        jac = np.empty((4, 4))
+        for k in range(4):
+            xp = list(x)
+            xp[k] += e
+            fk = f(xp[0], xp[1], xp[2], xp[3], current, dt)
+            jac[:, k] = [(fk[j] - x1[j]) / e for j in range(4)]
+        return x1, jac
+
+    def step(self, tc_meas: float, current: float, dt: float) -> np.ndarray:
+        k = self.ekf
+        x1, jac = self._linearise(k.x.tolist(), current, dt)
+        k.F = jac
+        k.Q = np.diag(self.q_psd * dt)
+        k.x = np.array(x1)
+        k.P = _sym_pd(jac @ k.P @ jac.T + k.Q)
+        k.x_prior, k.P_prior = k.x.copy(), k.P.copy()
+        k.update(np.array([tc_meas]), _hjac, _hx)
+        k.P = _sym_pd(k.P)
+        return np.asarray(k.x).copy()
+
+
+def _hjac(_x: np.ndarray) -> np.ndarray:
+    return EkfEstimator._H
+
+
+def make_estimator(kind: str, params: PlantParams, **kw: Any) -> UkfEstimator | EkfEstimator:
+    """``kind`` "ukf" or "ekf"."""
+    if kind == "ukf":
+        return UkfEstimator(params, **kw)
+    if kind == "ekf":
+        return EkfEstimator(params, **kw)
+    raise ValueError(f"unknown estimator {kind!r}; choose ukf or ekf")
+
+
+@dataclass
+class EstimationRun:
+    """Estimates over one trajectory; RMSEs (mK) against truth where it was given."""
+
+    x: np.ndarray  # (n, 4) posterior states; row 0 the initial state
+    rmse_mk: dict[str, float]
+    min_eig_p: float  # smallest eigenvalue of P seen (stays > 0)
+    max_asym_p: float  # largest |P - P^T| seen
+
+
+def run_estimator(est: UkfEstimator | EkfEstimator, tc_meas: np.ndarray, current: np.ndarray,
+                  dt: float, truth: dict[str, np.ndarray] | None = None, reset: bool = True,
+                  skip_s: float = 0.0) -> EstimationRun:
+    """Run ``est`` over a trajectory sampled every ``dt``: ``current[k]`` is held from sample k to
+    k+1 (the log convention). ``truth`` may hold ``tc``, ``tm``, ``th`` arrays (°C) and ``q``
+    (W, compared with the model's q_laser + q_dist); RMSEs skip the first ``skip_s`` seconds."""
+    n = len(tc_meas)
+    if reset:
+        est.reset(float(tc_meas[0]))
+    xs = np.empty((n, 4))
+    xs[0] = est.x
+    min_eig, max_asym = math.inf, 0.0
+    for k in range(1, n):
+        xs[k] = est.step(float(tc_meas[k]), float(current[k - 1]), dt)
+        p = est.P
+        max_asym = max(max_asym, float(np.max(np.abs(p - p.T))))
+        if k % 10 == 0 or k == n - 1:
+            min_eig = min(min_eig, float(np.linalg.eigvalsh(p)[0]))
+    rmse: dict[str, float] = {}
+    if truth:
+        k0 = min(n - 1, round(skip_s / dt))
+        cols = {"tc": 0, "tm": 1, "th": 2}
+        for name, col in cols.items():
+            if name in truth:
+                err = xs[k0:, col] - np.asarray(truth[name])[k0:]
+                rmse[name] = float(1e3 * np.sqrt(np.mean(err**2)))
+        if "q" in truth:
+            err = xs[k0:, 3] + est.params.q_laser - np.asarray(truth["q"])[k0:]
+            rmse["q_mw"] = float(1e3 * np.sqrt(np.mean(err**2)))
+    return EstimationRun(x=xs, rmse_mk=rmse, min_eig_p=min_eig, max_asym_p=max_asym)
+
+
+def evaluate_on_log(log: Any, params: PlantParams, kind: str = "ukf", runs: list[int] | None = None,
+                    skip_s: float = 0.0, **kw: Any) -> dict[str, Any]:
+    """Run an estimator over each run of a sweep log (reset at each run start) and report the
+    RMSE (mK) of Tc, Tm, Th against the simulator's truth, pooled over the runs."""
+    all_runs = log.runs()
+    idx = list(range(len(all_runs))) if runs is None else runs
+    est = make_estimator(kind, params, **kw)
+    sq: dict[str, float] = {}
+    n_tot = 0
+    per_run = []
+    for k in idx:
+        r = all_runs[k]
+        truth = ({"tc": r["sim_tc_c"], "tm": r["sim_tm_c"], "th": r["sim_th_c"]}
+                 if "sim_tm_c" in r else None)
+        res = run_estimator(est, r["tc_c"], r["i_set_a"], log.period, truth, skip_s=skip_s)
+        n = len(r["tc_c"]) - min(len(r["tc_c"]) - 1, round(skip_s / log.period))
+        for key, v in res.rmse_mk.items():
+            sq[key] = sq.get(key, 0.0) + v * v * n
+        n_tot += n
+        per_run.append({"run": k, **res.rmse_mk})
+    pooled = {key: math.sqrt(v / n_tot) for key, v in sq.items()} if n_tot else {}
+    return {"kind": kind, "rmse_mk": pooled, "runs": per_run, "config": est.config()}

@@ -1,0 +1,134 @@
+"""Grey-box identification: recovery on a synthetic sweep, bounds, identifiability, budget."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tecctl.estimate.greybox import (
+    LOG_PARAMS,
+    GreyBoxResult,
+    choose_substeps,
+    identify,
+    select_segments,
+    simulate_batch,
+)
+from tecctl.log.loader import SweepLog
+from tecctl.plant.params import get_preset, module_params
+from tecctl.plant.threenode import ThreeNodePlant
+
+
+def synthetic_log(preset: str = "paper", serial: str = "T1", n_runs: int = 10,
+                  duration_s: float = 40.0, noise_k: float = 2e-4, seed: int = 1) -> SweepLog:
+    """A sweep of random-step runs from the true plant (alpha at the datasheet value, so the
+    scale fixed by the fit is the true one), each run starting at rest."""
+    truth = replace(module_params(preset, serial), alpha_ref=get_preset(preset).alpha_ref)
+    rng = np.random.default_rng(seed)
+    dt, n = 0.1, round(duration_s / 0.1)
+    n_hold = 40  # hold each level 4 s
+    cur = np.repeat(rng.uniform(-0.8, 0.8, size=(n // n_hold + 1, n_runs)), n_hold, axis=0)[:n]
+    cur[0] = 0.0
+    tc0 = rng.uniform(20.0, 32.0, size=n_runs)
+    sim = simulate_batch(truth, tc0, cur[:-1], dt, substeps=4)
+    tc = np.vstack([tc0, sim]) + noise_k * rng.standard_normal((n, n_runs))
+    data = {"run": np.repeat(np.arange(n_runs), n).astype(float),
+            "t_s": np.tile(np.arange(n) * dt, n_runs),
+            "tc_c": tc.T.ravel(), "i_set_a": cur.T.ravel(), "i_meas_a": cur.T.ravel(),
+            "sim_tc_c": np.vstack([tc0, sim]).T.ravel()}
+    meta = {"driver": "sim", "preset": preset, "module": serial, "sample_period_s": dt}
+    log = SweepLog(path=Path("."), meta=meta, data=data)
+    log.meta["_truth"] = truth.to_dict()
+    return log
+
+
+@pytest.fixture(scope="module")
+def paper_fit() -> tuple[SweepLog, GreyBoxResult]:
+    log = synthetic_log()
+    return log, identify(log, noise_k=2e-4, seed=0)
+
+
+def test_recovers_parameters(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
+    log, res = paper_fit
+    truth = log.meta["_truth"]
+    est = res.params.to_dict()
+    # alpha is fixed at the true value here, so every well-identified parameter comes back
+    for name in ("c_c", "c_m", "c_h", "g_cm", "g_mh", "g_ha", "r_ref"):
+        assert est[name] == pytest.approx(truth[name], rel=0.01), name
+    assert est["alpha_ref"] == truth["alpha_ref"]
+    assert res.validation_rmse_mk < 0.5  # noise is 0.2 mK
+    assert res.fit["validation_rmse_truth_mk"] < 0.2
+    assert res.param_errors is not None and "c_c_per_alpha" in res.param_errors
+
+
+def test_bounded_and_topology_kept(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
+    _, res = paper_fit
+    prior = get_preset("paper")
+    for name in LOG_PARAMS:
+        ratio = getattr(res.params, name) / getattr(prior, name)
+        assert 1 / 3 - 1e-9 <= ratio <= 3 + 1e-9
+    assert abs(res.params.t_amb - prior.t_amb) <= 5.0
+    assert res.params.junction == prior.junction
+    assert res.params.g_ca == prior.g_ca
+
+
+def test_identifiability_flags_scale_symmetry(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
+    _, res = paper_fit
+    ident = res.identifiability
+    null = ident["all_params"]["unidentifiable_directions"]
+    scale = [d for d in null if "alpha_ref" in d["direction"]]
+    assert scale, null
+    loads = np.abs(list(scale[0]["direction"].values()))
+    assert len(loads) >= 10 and np.ptp(loads) < 1e-3  # every power/capacity parameter equally
+    assert scale[0]["relative_singular_value"] < 1e-7
+    assert "alpha_ref" in ident["fixed"]
+    fitted = ident["fitted"]
+    assert "alpha_ref" not in fitted["names"]
+    assert np.isfinite(fitted["condition_number"])
+    json.dumps(ident)
+
+
+def test_budget_uses_contiguous_run_prefixes() -> None:
+    log = synthetic_log(n_runs=20, duration_s=60.0)
+    runs = log.runs()
+    segs, hold = select_segments(runs, 0.05, seed=3, holdout_fraction=0.2, period=0.1)
+    segs2, hold2 = select_segments(runs, 0.05, seed=3, holdout_fraction=0.2, period=0.1)
+    assert [(s.run, s.length) for s in segs] == [(s.run, s.length) for s in segs2]
+    assert hold == hold2 and len(hold) == 4
+    assert not {s.run for s in segs} & set(hold)
+    used = sum(s.length for s in segs)
+    assert used == round(0.05 * log.n_samples)
+    assert all(s.length >= 300 or s.length == len(runs[s.run]["t_s"]) for s in segs[:-1])
+    other, _ = select_segments(runs, 0.05, seed=4, holdout_fraction=0.2, period=0.1)
+    assert [s.run for s in other] != [s.run for s in segs]
+
+
+def test_budget_fit_reports_fraction_and_roundtrips() -> None:
+    log = synthetic_log(n_runs=12, duration_s=50.0)
+    res = identify(log, budget=0.1, noise_k=2e-4, seed=0)
+    assert res.fraction_used == pytest.approx(0.1, abs=0.005)
+    assert res.fit["n_samples_used"] == round(0.1 * log.n_samples)
+    assert res.validation_rmse_mk < 5.0
+    blob = json.dumps(res.to_dict())
+    back = GreyBoxResult.from_dict(json.loads(blob))
+    assert back.params == res.params
+    assert back.validation_rmse_mk == res.validation_rmse_mk
+    assert back.identifiability == json.loads(json.dumps(res.identifiability))
+
+
+@pytest.mark.parametrize("preset", ["paper", "butterfly"])
+def test_decimated_simulation_matches_fine_plant(preset: str) -> None:
+    p = module_params(preset, "SN9")
+    rng = np.random.default_rng(0)
+    cur = np.repeat(rng.uniform(-0.5, 0.5, 30), 10)
+    fast = ThreeNodePlant(p, dt=0.01)
+    fast.reset(27.0)
+    ref = []
+    for i in cur:
+        ref.append(fast.step(float(i), 0.1).tc)
+    sim = simulate_batch(p, np.array([27.0]), cur[:, None], 0.1, choose_substeps(p, 0.1))[:, 0]
+    err = np.abs(sim - np.array(ref))  # a violent drive: the node swings by tens of kelvin
+    assert np.max(err) < 1.5e-3 and np.sqrt(np.mean(err**2)) < 3e-4
