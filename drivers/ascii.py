@@ -1,0 +1,294 @@
+"""Line-protocol TEC sources (Arroyo TECSource family and look-alikes) in current mode.
+
+The protocol is a **table**, not code: :file:`arroyo.toml` (shipped in this package) names the
+command strings, the serial settings and the error codes; a similar SCPI-like board needs a new
+table (``table="path/to/board.toml"`` or a dict), not a new driver.
+
+Set commands get no reply; queries get one line. A line protocol has no sequence numbers or CRC,
+so after a lost or unparsable reply the driver **resynchronises** before retrying: it flushes its
+input, sends the identification query and discards lines until the identification comes back
+(the board answers in order, so everything stale is behind it), then reads the board's error
+queue — a non-zero code is a :class:`~tecctl.errors.DeviceError`. Only then is the query retried,
+at most ``retries`` times, then :class:`~tecctl.errors.DriverTimeout`. A garbled digit that still
+reads as a number cannot be detected on such a link; junk that does not parse is.
+
+pyserial is imported lazily, inside :meth:`AsciiDriver._open_device`.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, ClassVar
+
+from tecctl.clock import Clock
+from tecctl.errors import (
+    ConfigError,
+    DeviceError,
+    DriverInitError,
+    DriverNotAvailable,
+    DriverOperationError,
+    DriverTimeout,
+)
+from tecctl_drivers.base import Driver, Limits, Sample
+
+log = logging.getLogger(__name__)
+
+REQUIRED = ("identify", "current_mode", "set_current", "read_temperature", "read_current",
+            "output", "current_limit")
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf)", re.IGNORECASE)
+MAX_LINE = 256
+
+
+class ReplyError(DriverOperationError):
+    """A reply line that does not parse as what the query asks for."""
+
+
+def load_table(table: str | Path | dict[str, Any]) -> dict[str, Any]:
+    """A command table: a dict, a TOML path, or the name of a table shipped in this package."""
+    if isinstance(table, dict):
+        data = dict(table)
+    else:
+        path = Path(table)
+        try:
+            if path.suffix == ".toml" or path.exists():
+                text = path.read_text()
+            else:
+                text = resources.files("tecctl_drivers").joinpath(f"{table}.toml").read_text()
+            data = tomllib.loads(text)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot load ASCII command table {table!r}: {exc}") from None
+    cmds = data.get("commands", {})
+    missing = [k for k in REQUIRED if k not in cmds]
+    if missing:
+        raise ConfigError(f"ASCII command table lacks {', '.join(missing)}")
+    data.setdefault("terminator", "\n")
+    data.setdefault("reply_terminator", "\n")
+    data.setdefault("encoding", "ascii")
+    data["errors"] = {int(k): str(v) for k, v in data.get("errors", {}).items()}
+    return data
+
+
+def parse_number(line: str) -> float:
+    """A reply that must be one number (``nan``/``inf`` parse; the base driver trips on them)."""
+    text = line.strip()
+    if not _NUMBER.fullmatch(text):
+        raise ReplyError(f"not a number: {line!r}")
+    return float(text)
+
+
+def parse_error_code(line: str) -> int:
+    """The first code of an error-queue reply (``0``, ``102``, ``102,"out of range"``)."""
+    head = line.strip().split(",", 1)[0].strip()
+    if not re.fullmatch(r"[+-]?\d{1,6}", head):
+        raise ReplyError(f"not an error code: {line!r}")
+    return int(head)
+
+
+class AsciiDriver(Driver):
+    """A SCPI-like TEC source driven in constant-current mode.
+
+    :param port: serial device or pyserial URL (required).
+    :param baud: serial speed (the table's, 38400 for Arroyo, when None).
+    :param timeout: seconds to wait for each reply line.
+    :param retries: resynchronise-and-retry rounds after a lost or unparsable reply.
+    :param table: the command table (a name shipped here, a TOML path or a dict).
+    """
+
+    name: ClassVar[str] = "ascii"
+    description: ClassVar[str] = "Arroyo-style SCPI TEC sources (line-based serial)"
+
+    def __init__(self, *, port: str | None = None, baud: int | None = None,
+                 timeout: float = 0.25, retries: int = 2,
+                 table: str | Path | dict[str, Any] = "arroyo", limits: Limits | None = None,
+                 clock: Clock | None = None) -> None:
+        super().__init__(limits=limits, timeout=timeout, clock=clock)
+        if not port:
+            raise DriverNotAvailable("the ascii driver needs --port (a device or a pyserial URL)")
+        if retries < 0:
+            raise ValueError("retries must be >= 0")
+        self.table = load_table(table)
+        self.cmd: dict[str, str] = self.table["commands"]
+        self.port = port
+        self.baud = baud or int(self.table.get("baud", 38400))
+        self.retries = retries
+        self._enc = str(self.table["encoding"])
+        self._term = str(self.table["terminator"]).encode(self._enc)
+        self._rterm = str(self.table["reply_terminator"]).encode(self._enc)
+        self._ser: Any = None
+        self._rx = bytearray()
+        self._link_lost: str | None = None
+        self.identification = ""
+        self.stats = {"queries": 0, "retried": 0, "resyncs": 0}
+
+    # -- transport ---------------------------------------------------------------------------
+    def _open_device(self) -> None:
+        try:
+            import serial
+        except ImportError as exc:  # pragma: no cover - pyserial is a dependency
+            raise DriverNotAvailable(f"pyserial is not installed: {exc}") from exc
+        try:
+            self._ser = serial.serial_for_url(self.port, baudrate=self.baud,
+                                              timeout=min(self.timeout, 0.05),
+                                              write_timeout=max(self.timeout, 1.0))
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DriverNotAvailable(f"cannot open port {self.port}: {exc}") from None
+        _no_delay(self._ser)
+        self._rx.clear()
+        self._link_lost = None
+        try:
+            self._ser.reset_input_buffer()
+            self.identification = self._query(self.cmd["identify"], lambda s: s.strip())
+            if not self.identification:
+                raise DriverInitError(f"empty identification from {self.port}")
+            if "clear" in self.cmd:
+                self._send(self.cmd["clear"])
+            self._send(self.cmd["output"].format(on=0))
+            self._send(self.cmd["current_mode"])
+            self._send(self.cmd["set_current"].format(amps=0.0))
+            self._check_errors()
+        except DriverTimeout as exc:
+            self._release()
+            raise DriverInitError(f"no TEC source answers on {self.port}: {exc}") from None
+        except BaseException:
+            self._release()
+            raise
+
+    def _close_device(self) -> None:
+        self._release()
+
+    def _release(self) -> None:
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            except Exception as exc:
+                log.debug("closing %s: %s", self.port, exc)
+            self._ser = None
+
+    def _lost(self, exc: BaseException) -> DriverOperationError:
+        self._link_lost = str(exc) or type(exc).__name__
+        return DriverOperationError(f"link to the TEC source on {self.port} lost: "
+                                    f"{self._link_lost}")
+
+    def _send(self, command: str) -> None:
+        if self._link_lost is not None or self._ser is None:
+            raise DriverOperationError(f"link to the TEC source on {self.port} lost: "
+                                       f"{self._link_lost or 'port closed'}")
+        try:
+            self._ser.write(command.encode(self._enc) + self._term)
+        except Exception as exc:
+            raise self._lost(exc) from None
+
+    def _read_line(self, deadline: float) -> str | None:
+        while True:
+            end = self._rx.find(self._rterm)
+            if end >= 0:
+                raw = bytes(self._rx[:end])
+                del self._rx[:end + len(self._rterm)]
+                try:
+                    return raw.decode(self._enc).rstrip("\r")
+                except UnicodeDecodeError:
+                    raise ReplyError(f"undecodable reply {raw!r}") from None
+            if len(self._rx) > MAX_LINE:
+                self._rx.clear()
+                raise ReplyError("over-long reply line")
+            if time.monotonic() >= deadline:
+                return None
+            try:
+                chunk = self._ser.read(max(1, min(self._ser.in_waiting, MAX_LINE)))
+            except Exception as exc:
+                raise self._lost(exc) from None
+            self._rx += chunk
+
+    def _flush_input(self) -> None:
+        self._rx.clear()
+        try:
+            self._ser.reset_input_buffer()
+        except Exception as exc:
+            raise self._lost(exc) from None
+
+    def _resync(self) -> bool:
+        """Realign replies with queries: send the identification query, drop lines until it
+        comes back. True when aligned."""
+        self.stats["resyncs"] += 1
+        self._flush_input()
+        self._send(self.cmd["identify"])
+        deadline = time.monotonic() + 2 * self.timeout
+        while True:
+            try:
+                line = self._read_line(deadline)
+            except ReplyError:
+                continue
+            if line is None:
+                return False
+            if line.strip() == self.identification:
+                return True
+
+    def _check_errors(self) -> None:
+        """Read the board's error queue; a non-zero code raises :class:`DeviceError`."""
+        q = self.cmd.get("error_query")
+        if not q:
+            return
+        code = self._query(q, parse_error_code, check_queue=False)
+        if code != 0:
+            raise DeviceError(code, self.table["errors"].get(code, "device error"))
+
+    def _query(self, command: str, parse: Any, check_queue: bool = True) -> Any:
+        """Send a query and parse its reply line, resynchronising and retrying (bounded)."""
+        self.stats["queries"] += 1
+        last = "no reply"
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.stats["retried"] += 1
+                if self._resync() and check_queue:
+                    self._check_errors()
+            self._send(command)
+            try:
+                line = self._read_line(time.monotonic() + self.timeout)
+                if line is None:
+                    last = f"no reply within {self.timeout:g} s"
+                    continue
+                return parse(line)
+            except ReplyError as exc:
+                last = str(exc)
+                log.debug("%s: %s (try %d)", command, exc, attempt + 1)
+        raise DriverTimeout(f"{command!r}: no valid reply after {self.retries + 1} tries ({last})")
+
+    # -- the Driver hooks --------------------------------------------------------------------
+    def _set_output(self, on: bool) -> None:
+        self._send(self.cmd["output"].format(on=1 if on else 0))
+
+    def _set_current(self, amps: float) -> None:
+        self._send(self.cmd["set_current"].format(amps=amps))
+
+    def _apply_current_limit(self, amps: float) -> None:
+        self._send(self.cmd["current_limit"].format(amps=amps))
+        self._check_errors()
+
+    def _read(self) -> Sample:
+        tc = self._query(self.cmd["read_temperature"], parse_number)
+        t = self.clock.now()
+        current = self._query(self.cmd["read_current"], parse_number)
+        return Sample(t=t, tc=tc, current=current)
+
+    def describe(self) -> dict[str, Any]:
+        return {"driver": self.name, "port": self.port, "baud": self.baud,
+                "table": self.table.get("name", "custom"), "identification": self.identification,
+                "timeout_s": self.timeout, "retries": self.retries, **self.stats}
+
+
+def _no_delay(ser: Any) -> None:
+    """Turn Nagle off on a ``socket://`` port: pyserial leaves it on, and a command followed by a
+    query would then wait for the peer's delayed ACK (~40 ms) on every cycle."""
+    sock = getattr(ser, "_socket", None)
+    if sock is not None:
+        import socket
+
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError as exc:  # not a TCP socket
+            log.debug("TCP_NODELAY: %s", exc)

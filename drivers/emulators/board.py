@@ -1,0 +1,235 @@
+"""What every emulated board shares: the plant behind an output stage, a watchdog, and faults.
+
+The plant runs on an injected clock (:class:`tecctl.clock.MonotonicClock` when serving a real
+client, a :class:`~tecctl.clock.VirtualClock` in tests), integrated up to ``clock.now()`` with the
+applied current held in between — the same zero-order hold as the ``sim`` driver.
+
+Faults (``--fault SPEC``), one spec per switch::
+
+    NAME            fire once at the default request number (50)
+    NAME@N          fire once at the N-th request the board receives (1-based)
+    NAME@N+         fire at the N-th request and at every request after it
+    NAME@Ts         fire once at the first request T seconds after the first request
+
+=============  ==================================================================================
+drop           the board executes the request but its reply is lost
+badcrc         the reply's CRC is wrong (MeCom only; on CAN a bad-CRC frame never arrives: drop)
+garble         some reply characters are replaced by junk
+delay          the reply comes late (``delay_s``, default 0.5 s: past a typical request timeout)
+errorN         the board answers with device error code N (MeCom 1-9, ASCII/CAN their codes)
+nan            the temperature sensor fails: NaN from then on (latched)
+range          the temperature reads out of range (120 °C) from then on (latched)
+disconnect     the link drops (socket or pty closed; CAN node goes silent)
+stuck          (CAN) the board repeats its last status frame with a frozen counter
+=============  ==================================================================================
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tecctl.clock import Clock, MonotonicClock
+from tecctl.errors import ConfigError
+from tecctl.plant.params import module_params, module_seed
+from tecctl.plant.threenode import ThreeNodePlant
+
+log = logging.getLogger(__name__)
+
+FAULT_NAMES = ("drop", "badcrc", "garble", "delay", "error", "nan", "range", "disconnect", "stuck")
+LATCHED = frozenset({"nan", "range"})
+DEFAULT_AT = 50
+OUT_OF_RANGE_C = 120.0
+
+_SPEC = re.compile(r"^(?P<name>[a-z]+?)(?P<code>\d+)?(?:@(?P<at>\d+(?:\.\d*)?)(?P<s>s)?"
+                   r"(?P<rep>\+)?)?$")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault: ``name`` (see the module table), its error ``code`` for ``error``,
+    and when: at request number ``at`` or ``at_s`` seconds after the first request;
+    ``repeat`` keeps it firing on every later request."""
+
+    name: str
+    code: int | None = None
+    at: int | None = DEFAULT_AT
+    at_s: float | None = None
+    repeat: bool = False
+
+    @property
+    def label(self) -> str:
+        return f"{self.name}{self.code or ''}"
+
+
+def parse_fault(spec: str) -> Fault:
+    """Parse ``NAME[N][@N|@Ts][+]`` (see the module docstring)."""
+    m = _SPEC.match(spec.strip().lower())
+    if not m or m["name"] not in FAULT_NAMES:
+        raise ConfigError(f"unknown fault {spec!r}; faults: {', '.join(FAULT_NAMES)} "
+                          "(error needs a code: error5), optionally @N, @Ts and a trailing +")
+    name = m["name"]
+    code = int(m["code"]) if m["code"] else None
+    if (name == "error") != (code is not None):
+        raise ConfigError(f"fault {spec!r}: only 'error' takes a code (error1 … error9)")
+    at: int | None = DEFAULT_AT
+    at_s: float | None = None
+    if m["at"] is not None:
+        if m["s"]:
+            at, at_s = None, float(m["at"])
+        else:
+            if "." in m["at"]:
+                raise ConfigError(f"fault {spec!r}: a request number is an integer")
+            at = int(m["at"])
+            if at < 1:
+                raise ConfigError(f"fault {spec!r}: requests count from 1")
+    return Fault(name, code, at, at_s, bool(m["rep"]))
+
+
+@dataclass
+class FaultPlan:
+    """Decides which faults hit each request. Call :meth:`on_request` once per request."""
+
+    faults: list[Fault] = field(default_factory=list)
+    supported: frozenset[str] | None = None
+    delay_s: float = 0.5
+    requests: int = 0
+    t_first: float | None = None
+    fired: list[str] = field(default_factory=list)
+    _done: set[int] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        if self.supported is not None:
+            for f in self.faults:
+                if f.name not in self.supported:
+                    raise ConfigError(f"fault {f.label!r} does not apply to this board "
+                                      f"(it takes: {', '.join(sorted(self.supported))})")
+
+    @classmethod
+    def parse(cls, specs: list[str] | tuple[str, ...], supported: frozenset[str] | None = None,
+              delay_s: float = 0.5) -> FaultPlan:
+        return cls([parse_fault(s) for s in specs], supported=supported, delay_s=delay_s)
+
+    def on_request(self, now: float) -> list[Fault]:
+        """Count one request; the faults that fire on it."""
+        self.requests += 1
+        if self.t_first is None:
+            self.t_first = now
+        out = []
+        for k, f in enumerate(self.faults):
+            if k in self._done and not f.repeat:
+                continue
+            due = (self.requests >= f.at) if f.at is not None else (
+                now - self.t_first >= (f.at_s or 0.0))
+            if not due:
+                continue
+            self._done.add(k)
+            out.append(f)
+            if len(self.fired) < 1000:
+                self.fired.append(f.label)
+            log.info("fault %s fired at request %d", f.label, self.requests)
+        return out
+
+
+class PlantBoard:
+    """A simulated module behind a current-mode output stage.
+
+    :param preset: plant preset (``paper``, ``butterfly``).
+    :param module: module serial (seeds the ±10 % parameter spread), None for the nominal plant.
+    :param clock: the board's time; the plant is integrated up to ``clock.now()``.
+    :param watchdog_s: turn the output off when the host sends nothing for this long while the
+        output is on (0 disables it). Protects the laser when the host process dies.
+    :param hw_limit_a: the output stage's own maximum current (A).
+    """
+
+    def __init__(self, preset: str = "paper", module: str | None = None, seed: int = 0,
+                 clock: Clock | None = None, watchdog_s: float = 1.0, hw_limit_a: float = 4.0,
+                 noise: bool = True, dt: float = 0.01) -> None:
+        try:
+            self.params = module_params(preset, module)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        self.preset, self.module = preset, module
+        self.clock: Clock = clock or MonotonicClock()
+        self.plant = ThreeNodePlant(self.params, dt=dt)
+        self.noise_k = self.params.noise_k if noise else 0.0
+        self._rng = np.random.default_rng([seed, module_seed(module or "")])
+        self.watchdog_s = watchdog_s
+        self.hw_limit_a = hw_limit_a
+        self.limit_a = hw_limit_a
+        self.command_a = 0.0
+        self.output_on = False
+        self.sensor_fault: str | None = None
+        self.watchdog_trips = 0
+        self._t_plant = self.clock.now()
+        self._last_host = self._t_plant
+
+    # -- plant -------------------------------------------------------------------------------
+    def advance(self) -> None:
+        now = self.clock.now()
+        n = int((now - self._t_plant) / self.plant.dt)
+        if n > 0:
+            self.plant.step(self.applied_current(), n * self.plant.dt)
+            self._t_plant += n * self.plant.dt
+
+    def applied_current(self) -> float:
+        if not self.output_on:
+            return 0.0
+        lim = min(self.limit_a, self.hw_limit_a)
+        return max(-lim, min(lim, self.command_a))
+
+    def set_output(self, on: bool) -> None:
+        self.advance()
+        self.output_on = on
+
+    def set_command(self, amps: float) -> None:
+        self.advance()
+        self.command_a = amps
+
+    def set_limit(self, amps: float) -> None:
+        self.advance()
+        self.limit_a = amps
+
+    def cold_side(self) -> float:
+        """The measured cold-side temperature (°C), with sensor noise and any sensor fault."""
+        self.advance()
+        if self.sensor_fault == "nan":
+            return float("nan")
+        if self.sensor_fault == "range":
+            return OUT_OF_RANGE_C
+        return self.plant.state.tc + self.noise_k * float(self._rng.standard_normal())
+
+    def sink(self) -> float:
+        self.advance()
+        return self.plant.state.th
+
+    def voltage(self) -> float:
+        """Terminal voltage: I R + Seebeck EMF across the module."""
+        self.advance()
+        s, p = self.plant.state, self.params
+        i = self.applied_current()
+        tj = s.tc if p.junction == "c" else s.tm
+        return float(i * p.resistance(s.th) + p.alpha(s.th) * (s.th - tj))
+
+    # -- host activity and the watchdog --------------------------------------------------------
+    def host_seen(self) -> None:
+        self._last_host = self.clock.now()
+
+    def check_watchdog(self) -> bool:
+        """Turn the output off if the host went quiet; True when it just tripped."""
+        if self.watchdog_s <= 0 or not self.output_on:
+            return False
+        if self.clock.now() - self._last_host > self.watchdog_s:
+            self.set_output(False)
+            self.command_a = 0.0
+            self.watchdog_trips += 1
+            log.warning("watchdog: no command for %.2f s, output off", self.watchdog_s)
+            return True
+        return False
+
+    def apply_fault(self, fault: Fault) -> None:
+        if fault.name in LATCHED:
+            self.sensor_fault = fault.name
