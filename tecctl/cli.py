@@ -7,6 +7,7 @@ import typer
 
 from tecctl import __version__
 from tecctl.commands import control as _control
+from tecctl.commands import emulate as _emulate
 from tecctl.commands import excite as _excite
 from tecctl.commands import fit as _fit
 from tecctl.commands import info as _info
@@ -38,6 +39,7 @@ app.command()(_fit.fit)
 app.command()(_control.control)
 app.command()(_info.drivers)
 app.command()(_info.profiles)
+app.command()(_emulate.emulate)
 
 
 def main() -> None:

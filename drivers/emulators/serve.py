@@ -16,7 +16,7 @@ import select
 import socket
 import threading
 import tty
-from typing import Protocol
+from typing import Protocol, Self
 
 from tecctl_drivers.emulators.mecom_emu import Out
 
@@ -38,7 +38,7 @@ class _Server:
         self._thread: threading.Thread | None = None
         self.disconnects = 0
 
-    def start(self) -> _Server:
+    def start(self) -> Self:
         self._thread = threading.Thread(target=self.serve, name=type(self).__name__, daemon=True)
         self._thread.start()
         return self
@@ -49,7 +49,10 @@ class _Server:
             self._thread.join(timeout=2.0)
         self._close()
 
-    def __enter__(self) -> _Server:
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
