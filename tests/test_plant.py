@@ -364,6 +364,31 @@ def test_batch_agrees_with_single_plants(name: str) -> None:
     assert tc.shape == (len(params),)
 
 
+@pytest.mark.parametrize("junction", ["c", "m"])
+def test_batch_stepper_matches_the_scalar_stepper(junction: str) -> None:
+    """Temperature-dependent alpha and R, disturbances in load and ambient, a set state."""
+    from tecctl.plant.params import ALPHA_K1, ALPHA_K2, R_K1, R_K2
+
+    params = [module_params(linear_plant(junction, alpha_k1=ALPHA_K1, alpha_k2=ALPHA_K2,
+                                         r_k1=R_K1, r_k2=R_K2), f"M{k}") for k in range(4)]
+    batch = PlantBatch(params)
+    singles = [ThreeNodePlant(p) for p in params]
+    batch.tc = np.array([15.0, 22.0, 31.0, 40.0])
+    batch.q_laser = np.array([0.0, 0.1, 0.15, 0.2])
+    batch.t_amb = np.array([20.0, 25.0, 30.0, 35.0])
+    for s, tc, q, ta in zip(singles, batch.tc, batch.q_laser, batch.t_amb, strict=True):
+        s.state = dataclasses.replace(s.state, tc=float(tc))
+        s.q_laser, s.t_amb = float(q), float(ta)
+    cur = np.array([-1.4, -0.2, 0.3, 1.1])
+    before = batch.tc
+    batch.step(cur, n=300)
+    assert before[0] == 15.0  # the returned/viewed state is never written in place
+    for s, i in zip(singles, cur, strict=True):
+        s.step(float(i), 3.0)
+    np.testing.assert_allclose(batch.x.T, [[s.state.tc, s.state.tm, s.state.th] for s in singles],
+                               rtol=0, atol=1e-10)
+
+
 def test_batch_rejects_empty_and_mixed_topologies() -> None:
     with pytest.raises(ValueError, match="at least one"):
         PlantBatch([])

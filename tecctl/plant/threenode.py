@@ -207,8 +207,97 @@ class ThreeNodePlant:
         return self.state
 
 
+def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 2
+                       ) -> Callable[[np.ndarray, Any, Any, Any], np.ndarray]:
+    """Return ``step(x, current, q_laser, t_amb) -> x_new`` for a batch whose parameters are arrays
+    of shape (n,) (or floats), with the state ``x`` of shape (3, n) in °C (rows T_c, T_m, T_h).
+
+    The same RK4 as :func:`make_stepper`, rewritten for few, large numpy operations (a batch of a
+    hundred modules is dominated by per-call overhead, not arithmetic): with the current held over
+    the step, every node's right-hand side is ``M·x + b + c2·x² + c3·x³`` in ``x = T_K − T_REF_K``,
+    where ``M`` (the conductances, plus the Peltier/Joule terms linear in x) and ``b, c2, c3`` are
+    computed once per step. Agrees with :func:`make_stepper` to rounding.
+    """
+
+    def arr(v: Any) -> np.ndarray:
+        return np.asarray(v, dtype=float)
+
+    icc, icm, ich = 1.0 / arr(p.c_c), 1.0 / arr(p.c_m), 1.0 / arr(p.c_h)
+    g_cm, g_mh, g_ch, g_ha, g_ca = (arr(v) for v in (p.g_cm, p.g_mh, p.g_ch, p.g_ha, p.g_ca))
+    shape = np.broadcast_shapes(*(a.shape for a in (icc, icm, ich, g_cm, g_mh, g_ch, g_ha, g_ca,
+                                                    arr(p.alpha_ref), arr(p.r_ref))))
+
+    def rows(*vals: np.ndarray) -> np.ndarray:
+        return np.stack([np.broadcast_to(v, shape) for v in vals])
+
+    inv_c = rows(icc, icm, ich)
+    # conduction, divided by the node capacitances: mat[k, l] multiplies node l in node k's balance
+    mat = np.stack([rows(-(g_cm + g_ch + g_ca) * icc, g_cm * icc, g_ch * icc),
+                    rows(g_cm * icm, -(g_cm + g_mh) * icm, g_mh * icm),
+                    rows(g_ch * ich, g_mh * ich, -(g_mh + g_ch + g_ha) * ich)])
+    amb = rows(g_ca * icc, np.zeros(shape), g_ha * ich)  # times the ambient, in x
+    # alpha(x)·T_K = alpha_ref·(1 + k1 x + k2 x²)(x + T_REF_K), a cubic in x; R(x) a quadratic
+    k1, k2 = arr(p.alpha_k1), arr(p.alpha_k2)
+    seebeck = [T_REF_K + 0.0 * k1, 1.0 + T_REF_K * k1, k1 + T_REF_K * k2, k2]
+    r0 = arr(p.r_ref)
+    ohm = [r0, r0 * arr(p.r_k1), r0 * arr(p.r_k2)]
+    j = 0 if p.junction == "c" else 1
+    sign = np.zeros((3, *shape))  # Peltier heat: + on the cold junction, - on the hot one
+    sign[j], sign[2] = 1.0, -1.0
+    faces = np.zeros((3, *shape))  # Joule heat: half on each face
+    faces[j], faces[2] = 0.5, 0.5
+    a0 = arr(p.alpha_ref)
+    pel = [sign * a0 * c * inv_c for c in seebeck]  # times I
+    jou = [faces * c * inv_c for c in ohm]  # times I²
+    off = KELVIN - T_REF_K
+    diag = np.arange(3)
+    h = dt / substeps
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    einsum = np.einsum
+
+    def step(x_c: np.ndarray, i: Any, q: Any, ta: Any) -> np.ndarray:
+        i2 = i * i
+        m = mat.copy()
+        m[diag, diag] += pel[1] * i + jou[1] * i2
+        b = amb * (ta + off) + pel[0] * i + jou[0] * i2
+        b[0] += q * icc
+        c2 = pel[2] * i + jou[2] * i2
+        c3 = pel[3] * i
+
+        def rhs(x: np.ndarray) -> np.ndarray:
+            r = einsum("kln,ln->kn", m, x)
+            r += b
+            t = c3 * x
+            t += c2
+            t *= x
+            t *= x
+            r += t
+            return r
+
+        x = x_c + off
+        for _ in range(substeps):
+            k1 = rhs(x)
+            k2 = rhs(x + h2 * k1)
+            k3 = rhs(x + h2 * k2)
+            k4 = rhs(x + h * k3)
+            k2 += k3
+            k2 *= 2.0
+            k2 += k1
+            k2 += k4
+            k2 *= h6
+            x = x + k2
+        return x - off
+
+    return step
+
+
 class PlantBatch:
-    """Many modules at once: every state and parameter is an array of shape (n_modules,)."""
+    """Many modules at once: every state and parameter is an array of shape (n_modules,).
+
+    The state lives in one array of shape (3, n_modules) (rows T_c, T_m, T_h, °C); ``tc``, ``tm``
+    and ``th`` are views of it, replaced (never written in place) by every step.
+    """
 
     def __init__(self, params: list[PlantParams], dt: float = 0.01, substeps: int = 2) -> None:
         if not params:
@@ -221,16 +310,44 @@ class PlantBatch:
         self.params = PlantParams(**stacked, junction=params[0].junction)  # type: ignore[arg-type]
         self.n = len(params)
         self.dt = dt
-        self._step = make_stepper(self.params, dt, substeps)
+        self._step = make_batch_stepper(self.params, dt, substeps)
         self.q_laser = np.asarray(self.params.q_laser, dtype=float)
         self.t_amb = np.asarray(self.params.t_amb, dtype=float)
-        ss = [steady_state(p, 0.0) for p in params]
-        self.tc, self.tm, self.th = (np.array(col) for col in zip(*ss, strict=True))
+        self.x = np.array([steady_state(p, 0.0) for p in params], dtype=float).T.copy()
+
+    def _set_row(self, k: int, value: Any) -> None:
+        x = self.x.copy()
+        x[k] = value
+        self.x = x
+
+    @property
+    def tc(self) -> np.ndarray:
+        return self.x[0]
+
+    @tc.setter
+    def tc(self, value: Any) -> None:
+        self._set_row(0, value)
+
+    @property
+    def tm(self) -> np.ndarray:
+        return self.x[1]
+
+    @tm.setter
+    def tm(self, value: Any) -> None:
+        self._set_row(1, value)
+
+    @property
+    def th(self) -> np.ndarray:
+        return self.x[2]
+
+    @th.setter
+    def th(self, value: Any) -> None:
+        self._set_row(2, value)
 
     def step(self, current: np.ndarray | float, n: int = 1) -> np.ndarray:
         """Advance ``n`` periods under ``current`` (A, shape (n_modules,) or scalar); returns T_c."""
-        tc, tm, th = self.tc, self.tm, self.th
+        x, step, q, ta = self.x, self._step, self.q_laser, self.t_amb
         for _ in range(n):
-            tc, tm, th = self._step(tc, tm, th, current, self.q_laser, self.t_amb)
-        self.tc, self.tm, self.th = tc, tm, th
-        return tc
+            x = step(x, current, q, ta)
+        self.x = x
+        return x[0]
