@@ -75,6 +75,11 @@ class NumpySurrogate:
     def lag_s(self) -> float:
         return float(self.meta["lag_s"])
 
+    @property
+    def u_mode(self) -> str:
+        """``mean``: u inputs are mean currents over 0.5 s periods; ``point``: instantaneous."""
+        return str(self.meta.get("u_mode", "point"))
+
     def predict_raw(self, rows: np.ndarray) -> np.ndarray:
         """dT/dt for raw rows [t, T, u, T_lag1, u_lag1, T_lag2, u_lag2] of shape (n, 7)."""
         r = np.asarray(rows, dtype=float)
