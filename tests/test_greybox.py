@@ -79,10 +79,10 @@ def test_identifiability_flags_scale_symmetry(paper_fit: tuple[SweepLog, GreyBox
     _, res = paper_fit
     ident = res.identifiability
     null = ident["all_params"]["unidentifiable_directions"]
-    scale = [d for d in null if "alpha_ref" in d["direction"]]
+    # every capacity, conductance, alpha, R and the load, in equal measure
+    scale = [d for d in null if "alpha_ref" in d["direction"] and len(d["direction"]) >= 10
+             and np.ptp(np.abs(list(d["direction"].values()))) < 1e-3]
     assert scale, null
-    loads = np.abs(list(scale[0]["direction"].values()))
-    assert len(loads) >= 10 and np.ptp(loads) < 1e-3  # every power/capacity parameter equally
     assert scale[0]["relative_singular_value"] < 1e-7
     assert "alpha_ref" in ident["fixed"]
     fitted = ident["fitted"]

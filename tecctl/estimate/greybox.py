@@ -330,16 +330,23 @@ def _identifiability(problem: _Problem, x: np.ndarray, scale_problem: _Problem) 
 
 
 def _truth_params(log: SweepLog) -> PlantParams | None:
+    """The simulated module: the plant recorded in the log's meta (robust to a preset retuned
+    after the sweep), else ``module_params(preset, module)``."""
     if log.meta.get("driver") != "sim":
         return None
+    plant = (log.meta.get("device") or {}).get("plant")
+    if plant:
+        try:
+            return PlantParams.from_dict(plant)
+        except (TypeError, ValueError):
+            pass
     preset, module = log.meta.get("preset"), log.meta.get("module")
     if preset:
         try:
             return module_params(preset, module)
         except ValueError:
-            pass
-    plant = (log.meta.get("device") or {}).get("plant")
-    return PlantParams.from_dict(plant) if plant else None
+            return None
+    return None
 
 
 def param_errors(est: PlantParams, truth: PlantParams) -> dict[str, float]:
