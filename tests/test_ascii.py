@@ -1,0 +1,236 @@
+"""ASCII (Arroyo-style) driver: scripted (command, reply) protocol tests over a ``ascript://``
+pyserial URL handler, the table as data, resynchronisation after lost replies, the driver against
+the emulator on an injected clock, and hypothesis fuzzing of the reply parsers."""
+
+from __future__ import annotations
+
+import sys
+import types
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tecctl.clock import VirtualClock
+from tecctl.errors import ConfigError, DeviceError, DriverTimeout
+from tecctl_drivers import ascii as ascii_drv
+from tecctl_drivers.base import Limits
+from tecctl_drivers.emulators.ascii_emu import ArroyoBoard
+from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
+
+IDN = b"Arroyo Instruments,5305 TECSource,SN1,1.0\r\n"
+PEERS: dict[str, Any] = {}
+
+
+class Script:
+    def __init__(self, pairs: list[tuple[bytes, bytes | None]]) -> None:
+        self.pairs, self.used, self.mismatch = list(pairs), 0, None
+
+    def on_write(self, data: bytes, rx: bytearray) -> None:
+        want, reply = self.pairs[self.used] if self.used < len(self.pairs) else (None, None)
+        if data != want:
+            self.mismatch = f"command {self.used}: sent {data!r}, script expects {want!r}"
+            raise AssertionError(self.mismatch)
+        self.used += 1
+        if reply:
+            rx += reply
+
+    def assert_done(self) -> None:
+        assert self.mismatch is None, self.mismatch
+        assert self.used == len(self.pairs), f"{len(self.pairs) - self.used} pairs left unused"
+
+
+class ScriptSerial(serial.SerialBase):  # type: ignore[misc]
+    def open(self) -> None:
+        self.peer = PEERS[self.portstr.split("://", 1)[1]]
+        self._rx = bytearray()
+        self.is_open = True
+
+    def _reconfigure_port(self, *args: Any) -> None:
+        pass
+
+    def close(self) -> None:
+        self.is_open = False
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._rx)
+
+    def read(self, size: int = 1) -> bytes:
+        data = bytes(self._rx[:size])
+        del self._rx[:size]
+        return data
+
+    def write(self, data: bytes) -> int:
+        if isinstance(self.peer, Script):
+            self.peer.on_write(bytes(data), self._rx)
+        else:
+            for out in self.peer.feed(bytes(data)):
+                self._rx += out.data
+        return len(data)
+
+    def reset_input_buffer(self) -> None:
+        self._rx.clear()
+
+    def reset_output_buffer(self) -> None:
+        pass
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _handler() -> Iterator[None]:
+    pkg = types.ModuleType("tecctl_test_ascii_urls")
+    mod = types.ModuleType("tecctl_test_ascii_urls.protocol_ascript")
+    mod.Serial = ScriptSerial  # type: ignore[attr-defined]
+    sys.modules[pkg.__name__], sys.modules[mod.__name__] = pkg, mod
+    serial.protocol_handler_packages.append(pkg.__name__)
+    yield
+    serial.protocol_handler_packages.remove(pkg.__name__)
+
+
+OPEN = [(b"*IDN?\n", IDN), (b"*CLS\n", None), (b"TEC:OUT 0\n", None), (b"TEC:MODE:ITE\n", None),
+        (b"TEC:ITE 0.0000\n", None), (b"ERR?\n", b"0\r\n"),
+        (b"TEC:LIM:ITE 1.500\n", None), (b"ERR?\n", b"0\r\n")]
+
+
+def scripted(name: str, pairs: list[tuple[bytes, bytes | None]], **kw: Any) -> tuple[Script, Any]:
+    s = Script(pairs)
+    PEERS[name] = s
+    return s, ascii_drv.AsciiDriver(port=f"ascript://{name}", timeout=0.05,
+                                    limits=Limits(current_a=1.5), **kw)
+
+
+def test_scripted_session() -> None:
+    s, d = scripted("session", [*OPEN,
+        (b"TEC:OUT 1\n", None),
+        (b"TEC:T?\n", b"25.1234\r\n"), (b"TEC:ITE?\n", b"0.5000\r\n"),
+        (b"TEC:ITE 0.2500\n", None),
+        (b"TEC:ITE 0.0000\n", None), (b"TEC:OUT 0\n", None)])
+    with d:
+        assert d.identification.startswith("Arroyo")
+        assert d.baud == 38400
+        d.enable_output()
+        sample = d.read()
+        assert (sample.tc, sample.current) == (25.1234, 0.5)
+        d.set_current(0.25)
+    s.assert_done()
+
+
+def test_scripted_lost_reply_resyncs_then_retries() -> None:
+    s, d = scripted("resync", [*OPEN,
+        (b"TEC:T?\n", None),
+        (b"*IDN?\n", b"25.0000\r\n" + IDN),  # a late reply, then the identification
+        (b"ERR?\n", b"0\r\n"),
+        (b"TEC:T?\n", b"25.5000\r\n")])
+    d.open()
+    assert d._query("TEC:T?", ascii_drv.parse_number) == 25.5
+    assert d.stats["resyncs"] == 1
+    d._open = False
+    s.assert_done()
+
+
+def test_scripted_failed_query_reports_the_queued_device_error() -> None:
+    s, d = scripted("deverr", [*OPEN,
+        (b"TEC:T?\n", None), (b"*IDN?\n", IDN), (b"ERR?\n", b"105\r\n")])
+    d.open()
+    with pytest.raises(DeviceError) as exc:
+        d.read()
+    assert (exc.value.code, exc.value.meaning) == (105, "temperature sensor open or shorted")
+    d._open = False
+    s.assert_done()
+
+
+def test_scripted_garbage_then_timeout() -> None:
+    pairs = [*OPEN, (b"TEC:T?\n", b"2#.5\r\n")]
+    for _ in range(2):
+        pairs += [(b"*IDN?\n", IDN), (b"ERR?\n", b"0\r\n"), (b"TEC:T?\n", None)]
+    s, d = scripted("garbage", pairs)
+    d.open()
+    with pytest.raises(DriverTimeout, match="after 3 tries"):
+        d.read()
+    d._open = False
+    s.assert_done()
+
+
+def test_a_similar_board_is_a_new_table_not_new_code() -> None:
+    table = {"name": "other", "baud": 9600, "terminator": "\r\n",
+             "commands": {"identify": "ID?", "current_mode": "MODE CC",
+                          "set_current": "I {amps:.3f}", "read_temperature": "T?",
+                          "read_current": "I?", "output": "OUT{on}", "current_limit": "ILIM {amps}"}}
+    s, d = scripted("other", [
+        (b"ID?\r\n", b"OTHER TEC 1\n"), (b"OUT0\r\n", None), (b"MODE CC\r\n", None),
+        (b"I 0.000\r\n", None), (b"ILIM 1.5\r\n", None), (b"OUT1\r\n", None),
+        (b"T?\r\n", b"30.0\n"), (b"I?\r\n", b"-0.1\n"), (b"I 0.000\r\n", None),
+        (b"OUT0\r\n", None)], table=table)
+    with d:
+        assert d.baud == 9600
+        d.enable_output()
+        assert d.read().tc == 30.0
+    s.assert_done()
+
+
+def test_table_validation() -> None:
+    with pytest.raises(ConfigError, match="lacks"):
+        ascii_drv.load_table({"commands": {"identify": "*IDN?"}})
+    with pytest.raises(ConfigError):
+        ascii_drv.load_table("no-such-table")
+    assert ascii_drv.load_table("arroyo")["errors"][102] == "parameter out of range"
+
+
+def test_driver_against_emulator_on_injected_clock() -> None:
+    clock = VirtualClock()
+    board = PlantBoard(module="SN0002", clock=clock, noise=False)
+    PEERS["emu"] = ArroyoBoard(board)
+    d = ascii_drv.AsciiDriver(port="ascript://emu", clock=clock, limits=Limits(current_a=1.0))
+    with d:
+        d.enable_output()
+        t0 = d.read().tc
+        d.set_current(-1.0)  # negative cools
+        clock.advance(20.0)
+        s = d.read()
+        assert s.current == pytest.approx(-1.0)
+        assert s.tc < t0 - 0.5
+    assert not board.output_on
+
+
+def test_emulator_queues_errors_for_bad_commands() -> None:
+    emu = ArroyoBoard(PlantBoard(clock=VirtualClock()))
+    outs = emu.feed(b"TEC:ITE 0.5\nBOGUS\nTEC:ITE 99\nERR?\nERR?\nERR?\nERR?\n")
+    assert [o.data for o in outs] == [b"103\r\n", b"101\r\n", b"102\r\n", b"0\r\n"]
+
+
+def test_emulator_error_fault_swallows_the_query() -> None:
+    emu = ArroyoBoard(PlantBoard(clock=VirtualClock()), faults=FaultPlan.parse(["error104@1"]))
+    assert emu.feed(b"TEC:T?\n") == []
+    assert [o.data for o in emu.feed(b"ERR?\n")] == [b"104\r\n"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=30))
+def test_fuzz_number_parser(text: str) -> None:
+    try:
+        v = ascii_drv.parse_number(text)
+    except ascii_drv.ReplyError:
+        return
+    assert isinstance(v, float)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=80))
+def test_fuzz_reply_lines_never_crash_the_driver(data: bytes) -> None:
+    PEERS["fuzz"] = Script([(b"TEC:T?\n", data)])
+    d = ascii_drv.AsciiDriver(port="ascript://fuzz", timeout=0.001, retries=0)
+    d._ser = serial.serial_for_url("ascript://fuzz")
+    try:
+        v = d._query("TEC:T?", ascii_drv.parse_number)
+    except (ascii_drv.ReplyError, DriverTimeout):
+        return
+    assert isinstance(v, float)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=60))
+def test_fuzz_emulator_parser_never_crashes(data: bytes) -> None:
+    ArroyoBoard(PlantBoard(clock=VirtualClock())).feed(data + b"\n")
