@@ -1,0 +1,240 @@
+"""CAN profile: the DBC states ids, resolutions and ranges; the emulator's hand-written bit
+layout agrees with cantools' reading of the DBC; a scripted (command, reply) session on a
+python-can virtual bus; staleness, the rolling counter and the watchdog."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tecctl.clock import VirtualClock
+from tecctl.errors import DeviceError, DriverInitError, DriverTimeout, LimitTrip
+from tecctl_drivers.base import Limits
+from tecctl_drivers.can_driver import CanDriver, dbc_path, load_database
+from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
+from tecctl_drivers.emulators.can_emu import CanBoard, decode_command, encode_status
+
+_names = (f"tecctl-test-can-{k}" for k in itertools.count())
+
+
+def wait_for(pred: Any, timeout: float = 1.0) -> None:
+    """Bounded wait for another thread (the bus is asynchronous)."""
+    ev = threading.Event()
+    for _ in range(int(timeout / 0.005)):
+        if pred():
+            return
+        ev.wait(0.005)
+    assert pred()
+
+
+@pytest.fixture
+def channel() -> str:
+    return next(_names)
+
+
+@pytest.fixture(scope="module")
+def db() -> Any:
+    return load_database()
+
+
+def test_dbc_states_ids_resolutions_ranges_and_watchdog(db: Any) -> None:
+    cmd, status = db.get_message_by_name("TEC_Command"), db.get_message_by_name("TEC_Status")
+    assert (cmd.frame_id, status.frame_id) == (0x201, 0x181)
+    sig = {s.name: s for s in status.signals}
+    assert sig["ColdSideTemp"].scale == 0.001
+    assert (sig["ColdSideTemp"].minimum, sig["ColdSideTemp"].maximum) == (-50, 130)
+    assert {"SinkTemp", "ActualCurrent", "ActualVoltage", "OutputOn", "WatchdogTrip",
+            "SensorFault", "ErrorCode", "Counter"} <= set(sig)
+    assert {s.name for s in cmd.signals} >= {"CurrentSetpoint", "CurrentLimit", "OutputEnable",
+                                             "Counter"}
+    assert status.cycle_time == 10
+    text = dbc_path().read_text()
+    assert "Watchdog" in text and "500 ms" in text
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-50, 130), st.floats(-40, 100), st.floats(-4, 4), st.floats(-10, 10),
+       st.booleans(), st.booleans(), st.integers(0, 15), st.integers(0, 15))
+def test_emulator_layout_agrees_with_the_dbc(tc: float, sink: float, i: float, v: float,
+                                             on: bool, wd: bool, err: int, ctr: int) -> None:
+    db = load_database()
+    data = encode_status(tc, sink, i, v, on, wd, False, False, err, ctr)
+    d = db.get_message_by_name("TEC_Status").decode(data, decode_choices=False)
+    assert d["ColdSideTemp"] == pytest.approx(tc, abs=0.0006)
+    assert d["SinkTemp"] == pytest.approx(sink, abs=0.051)
+    assert d["ActualCurrent"] == pytest.approx(i, abs=0.0006)
+    assert d["ActualVoltage"] == pytest.approx(v, abs=0.011)
+    assert (d["OutputOn"], d["WatchdogTrip"], d["ErrorCode"], d["Counter"]) == (on, wd, err, ctr)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-4, 4), st.floats(0, 4), st.booleans(), st.integers(0, 15))
+def test_command_layout_agrees_with_the_dbc(sp: float, lim: float, en: bool, ctr: int) -> None:
+    db = load_database()
+    data = db.get_message_by_name("TEC_Command").encode(
+        {"CurrentSetpoint": round(sp, 3), "CurrentLimit": round(lim, 3), "OutputEnable": int(en),
+         "ClearFault": 0, "Counter": ctr})
+    c = decode_command(data)
+    assert c["setpoint"] == pytest.approx(round(sp, 3), abs=1e-9)
+    assert c["limit"] == pytest.approx(round(lim, 3), abs=1e-9)
+    assert (c["enable"], c["counter"]) == (float(en), float(ctr))
+
+
+# -- scripted session -----------------------------------------------------------------------
+class ScriptedPeer:
+    """Plays the board: each expected command (signals, checked) is answered by status frames."""
+
+    def __init__(self, channel: str, pairs: list[tuple[dict[str, float], dict[str, float]]],
+                 db: Any) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.pairs, self.used, self.errors = pairs, 0, []  # type: ignore[var-annotated]
+        self.cmd, self.status = (db.get_message_by_name(n) for n in ("TEC_Command", "TEC_Status"))
+        self.counter = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self) -> None:
+        while not self._stop.is_set() and self.used < len(self.pairs):
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            want, reply = self.pairs[self.used]
+            got = self.cmd.decode(msg.data)
+            if msg.arbitration_id != 0x201 or any(got[k] != pytest.approx(v)
+                                                  for k, v in want.items()):
+                self.errors.append(f"command {self.used}: {got} (id {msg.arbitration_id:#x}), "
+                                   f"expected {want}")
+                return
+            self.counter = (self.counter + 1) & 0xF
+            base = {"ColdSideTemp": 25.0, "SinkTemp": 25.0, "ActualCurrent": 0.0,
+                    "ActualVoltage": 0.0, "OutputOn": 0, "WatchdogTrip": 0, "SensorFault": 0,
+                    "OverTemp": 0, "ErrorCode": 0}
+            data = self.status.encode({**base, **reply, "Counter": self.counter})
+            self.bus.send(can.Message(arbitration_id=0x181, data=data, is_extended_id=False))
+            self.used += 1
+
+    def __enter__(self) -> ScriptedPeer:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self.thread.join(2)
+        self.bus.shutdown()
+
+    def assert_done(self) -> None:
+        assert not self.errors, self.errors
+        assert self.used == len(self.pairs), f"{len(self.pairs) - self.used} pairs left unused"
+
+
+def test_scripted_session(channel: str, db: Any) -> None:
+    pairs = [
+        ({"OutputEnable": 0, "CurrentSetpoint": 0.0, "Counter": 1}, {}),          # open
+        ({"CurrentLimit": 1.2, "Counter": 2}, {}),                                 # limit
+        ({"OutputEnable": 1, "Counter": 3}, {"OutputOn": 1, "ColdSideTemp": 24.5}),
+        ({"CurrentSetpoint": 0.75, "OutputEnable": 1, "Counter": 4},
+         {"OutputOn": 1, "ActualCurrent": 0.75, "ColdSideTemp": 24.75}),
+        ({"CurrentSetpoint": 0.0, "Counter": 5}, {}),                              # close
+        ({"OutputEnable": 0, "Counter": 6}, {}),
+    ]
+    with ScriptedPeer(channel, pairs, db) as peer:
+        d = CanDriver(interface="virtual", channel=channel, timeout=0.5,
+                      limits=Limits(current_a=1.2))
+        with d:
+            d.enable_output()
+            wait_for(lambda: peer.used >= 3)
+            assert d.read().tc == pytest.approx(24.5)
+            d.set_current(0.75)
+            wait_for(lambda: peer.used >= 4)
+            s = d.read()
+            assert (s.tc, s.current) == (pytest.approx(24.75), pytest.approx(0.75))
+        peer.thread.join(1)
+    peer.assert_done()
+
+
+def test_no_board_is_an_init_error(channel: str) -> None:
+    with pytest.raises(DriverInitError, match="no status frame"):
+        CanDriver(interface="virtual", channel=channel, timeout=0.05).open()
+
+
+# -- against the emulator -------------------------------------------------------------------
+@pytest.fixture
+def emulated(channel: str) -> Iterator[tuple[CanBoard, str]]:
+    bus = can.Bus(interface="virtual", channel=channel)
+    board = CanBoard(bus, PlantBoard(module="SN0003", watchdog_s=0.3))
+    yield board, channel
+    board.stop()
+    bus.shutdown()
+
+
+def test_driver_against_emulator(emulated: tuple[CanBoard, str]) -> None:
+    board, channel = emulated
+    board.start()
+    d = CanDriver(interface="virtual", channel=channel, timeout=0.2)
+    with d:
+        d.enable_output()
+        d.set_current(0.5)
+        board._stop.wait(0.05)
+        s = d.read()
+        assert s.current == pytest.approx(0.5, abs=0.002)
+        assert s.extra["output_on"] == 1.0
+        assert board.board.output_on
+    wait_for(lambda: not board.board.output_on)
+
+
+@pytest.mark.parametrize(("fault", "error"), [("stuck@3", DriverTimeout),
+                                               ("disconnect@3", DriverTimeout),
+                                               ("error2@3", DeviceError), ("nan@3", LimitTrip)])
+def test_faults_raise_typed_errors(channel: str, fault: str, error: type[Exception]) -> None:
+    bus = can.Bus(interface="virtual", channel=channel)
+    board = CanBoard(bus, PlantBoard(), faults=FaultPlan.parse([fault])).start()
+    try:
+        d = CanDriver(interface="virtual", channel=channel, timeout=0.1)
+        with pytest.raises(error), d:
+            d.enable_output()
+            for _ in range(50):
+                d.read()
+                board._stop.wait(0.01)
+        assert not d.is_open
+    finally:
+        board.stop()
+        bus.shutdown()
+
+
+def test_watchdog_on_an_injected_clock(channel: str) -> None:
+    """No sleeps: the board is polled by hand on a virtual clock."""
+    clock = VirtualClock()
+    bus, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    board = CanBoard(bus, PlantBoard(clock=clock, watchdog_s=0.5))
+    db = load_database()
+    cmd = db.get_message_by_name("TEC_Command")
+
+    def send(enable: int, ctr: int) -> None:
+        host.send(can.Message(arbitration_id=0x201, is_extended_id=False, data=cmd.encode(
+            {"CurrentSetpoint": 0.5, "CurrentLimit": 1.0, "OutputEnable": enable,
+             "ClearFault": 0, "Counter": ctr})))
+
+    send(1, 1)
+    board.poll()
+    assert board.board.output_on
+    for _ in range(4):  # a repeated counter does not feed the watchdog
+        clock.advance(0.2)
+        send(1, 1)
+        board.poll()
+    assert not board.board.output_on and board.watchdog_latched
+    send(1, 2)
+    board.poll()
+    assert not board.board.output_on  # latched until OutputEnable 0 then 1
+    send(0, 3)
+    send(1, 4)
+    board.poll()
+    assert board.board.output_on
+    bus.shutdown()
+    host.shutdown()
