@@ -92,9 +92,16 @@ class SimDriver(Driver):
         )
 
     def start_run(self, initial_tc: float | None = None) -> None:
+        """Start a run at rest at ``initial_tc``: the steady state that the holding current keeps
+        there (so a fast package does not drift off its start before the first sample), or, where
+        no current within the limit holds it, the hidden nodes at rest around a pinned cold side."""
         self._advance()
         if initial_tc is not None:
-            self.plant.reset(initial_tc)
+            try:
+                self.settle_at(initial_tc)
+                self._command = 0.0
+            except (RuntimeError, ValueError):
+                self.plant.reset(initial_tc)
         self._t_plant = self.clock.now()
 
     def settle_at(self, tc: float) -> float:

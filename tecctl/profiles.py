@@ -240,15 +240,20 @@ def build_profile(doc: dict[str, Any], source: str, seed: int | None = None,
         except (KeyError, TypeError, ValueError):
             raise ConfigError(f"{source}: every run needs a numeric duration") from None
         init = spec.pop("initial_tc", None)
+        if dur < 2 * period:
+            raise ConfigError(f"{source}: run duration {dur} s is shorter than two samples")
+        # The waveform is generated at its full length and then cut, so a --duration cap
+        # truncates a run instead of squeezing its waveform into less time.
+        n_full = round(dur / period)
+        cur = np.clip(WAVEFORMS[kind](n_full, period, spec, rng), -max_current, max_current)
         if duration is not None:
             remaining = duration - total
             if runs and remaining < 2 * period:  # nothing left worth a run (or a rounding sliver)
                 break
-            dur = min(dur, remaining)
-        if dur < 2 * period:
-            raise ConfigError(f"{source}: run duration {dur} s is shorter than two samples")
-        n = round(dur / period)
-        cur = np.clip(WAVEFORMS[kind](n, period, spec, rng), -max_current, max_current)
+            if remaining < 2 * period:
+                raise ConfigError(f"--duration {duration:g} s is shorter than two samples")
+            cur = cur[:min(n_full, round(remaining / period))]
+        n = len(cur)
         runs.append(Run(kind, n * period, None if init is None else float(init), spec, cur))
         total += n * period
     return Profile(name, str(doc.get("description", "")), period, seed, runs, source)

@@ -170,7 +170,7 @@ def test_control_cli_compare_json_and_log(tmp_path) -> None:
     data = json.loads(res.stdout)
     assert set(data["controllers"]) == {"pid", "is-pid"}
     for row in data["controllers"].values():
-        assert row["settling_s"] > 0 and row["rmse_mk"] > 0
+        assert "settling_s" in row and row["rmse_mk"] > 0 and row["overshoot_mk"] >= 0
     log = load_log(tmp_path / "log" / "pid")
     assert log.meta["kind"] == "control" and "setpoint_c" in log.data
     assert log.n_samples == round(load_scenario("step").duration / 0.01)

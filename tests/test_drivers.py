@@ -270,11 +270,14 @@ def test_sim_start_run_pins_the_cold_side() -> None:
         d.start_run(18.5)
         s = d.read()
         assert s.tc == pytest.approx(18.5)
-        # the hidden nodes are at rest given the pinned cold side (the cold side itself is not:
-        # nothing holds it at 18.5 °C once the run starts)
+        # the module is at rest at 18.5 °C: the steady state its holding current keeps there
+        # (what a module held at the run's start temperature looks like when the profile begins)
+        from tecctl.plant.threenode import holding_current
+
+        i_hold = holding_current(d.params, 18.5)
         st = d.plant.state
-        _, dtm, dth = d.plant._rhs(st.tc, st.tm, st.th, 0.0, d.plant.q_laser, d.plant.t_amb)
-        assert abs(dtm) < 1e-9 and abs(dth) < 1e-9
+        dtc, dtm, dth = d.plant._rhs(st.tc, st.tm, st.th, i_hold, d.plant.q_laser, d.plant.t_amb)
+        assert max(abs(dtc), abs(dtm), abs(dth)) < 1e-7
 
 
 def test_sim_noise_is_seeded_and_about_2_mk() -> None:

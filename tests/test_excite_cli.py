@@ -203,8 +203,6 @@ def test_env_var_selects_the_driver(runner: CliRunner, tmp_path: Path,
                        "unknown driver 'nope'")
 
 
-@pytest.mark.xfail(strict=True, reason="tecctl.commands.common.error_edge prints through rich, "
-                   "which wraps at the console width; needs soft_wrap=True there")
 def test_long_errors_stay_on_one_line(runner: CliRunner, tmp_path: Path) -> None:
     """A long message (the unknown-profile list runs past 120 columns) must stay on one line."""
     r = excite(runner, tmp_path / "log", "--profile", "no-such-profile-" + "x" * 60)

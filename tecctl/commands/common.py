@@ -44,7 +44,7 @@ def error_edge() -> Iterator[None]:
     try:
         yield
     except TecctlError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         err_console.print("[bold yellow]interrupted[/]: output disabled")
