@@ -101,11 +101,18 @@ BUTTERFLY = PlantParams(
 )
 
 # `paper`: tuned toward the seed paper's own plant (Peltier on the cold and hot nodes, passive
-# middle node, slower package) so that its fixed-gain PID reproduces the paper's step row.
-# See README "The paper preset" for what it reproduces and how it was found.
+# middle node) so that its fixed-gain PID (Kp 1.5 A/K, Ki 0.08 A/(K·s), Kd 0.3 A·s/K, ±1.5 A,
+# 100 Hz, 2 mK noise) comes near its step row (Table 4: settling 18.3 s, overshoot 160 mK, SS error
+# 8.2 mK) — two of its three figures. On a 25 -> 27 °C step from a bumpless steady start
+# (tecctl.control.pid.PID defaults; benchmarks/tune_paper_preset.py): settling into ±40 mK (2 %)
+# ≈ 21 s and SS error (mean |e| over the last 10 s of 60 s) ≈ 7 mK, both inside ±30 %; there is
+# no overshoot (the response creeps up from below on the slow integral, Kp/Ki ≈ 19 s) and ±10 mK
+# is reached only at the end of the run. No plant of this topology found gives the 160 mK
+# without the loop ringing on the derivative (cold node under ~0.17 J/K). Time constants ≈ 0.4,
+# 1.6, 5.5 s. Found by a vectorised random search (benchmarks/tune_paper_preset.py).
 PAPER = PlantParams(
-    c_c=0.6, c_m=0.8, c_h=4.0,
-    g_cm=0.12, g_mh=0.25, g_ch=0.01, g_ha=0.6, g_ca=0.01,
+    c_c=0.35, c_m=2.0, c_h=7.1,
+    g_cm=0.104, g_mh=3.5, g_ch=0.0023, g_ha=1.67, g_ca=0.112,
     alpha_ref=7.0e-3, r_ref=1.07, q_laser=0.15, t_amb=25.0, junction="c",
     alpha_k1=ALPHA_K1, alpha_k2=ALPHA_K2, r_k1=R_K1, r_k2=R_K2,
 )
