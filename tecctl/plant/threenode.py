@@ -64,10 +64,14 @@ def make_rhs(p: PlantParams) -> Rhs:
     return rhs
 
 
-def make_stepper(p: PlantParams, dt: float, substeps: int = 2
+def make_stepper(p: PlantParams, dt: float, substeps: int = 1
                  ) -> Callable[[Any, Any, Any, Any, Any, Any], tuple[Any, Any, Any]]:
     """Return ``step(tc, tm, th, current, q_laser, t_amb)`` advancing the state by ``dt`` seconds
-    with ``substeps`` classical RK4 steps (zero-order hold on the inputs)."""
+    with ``substeps`` classical RK4 steps (zero-order hold on the inputs).
+
+    One RK4 step per 10 ms period is the default: the fastest time constant of either preset is
+    ≈ 0.09 s, so h/τ ≈ 0.1 and the error against ``solve_ivp`` is ~1e-7 K (tested), four orders
+    below the 2 mK sensor noise — sub-stepping would only halve the speed."""
     rhs = make_rhs(p)
     h = dt / substeps
     h2 = 0.5 * h
@@ -163,7 +167,7 @@ class ThreeNodePlant:
     may be called with any multiple of it.
     """
 
-    def __init__(self, params: PlantParams, dt: float = 0.01, substeps: int = 2,
+    def __init__(self, params: PlantParams, dt: float = 0.01, substeps: int = 1,
                  state: PlantState | None = None) -> None:
         self.params = params
         self.dt = dt
@@ -207,7 +211,7 @@ class ThreeNodePlant:
         return self.state
 
 
-def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 2
+def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1
                        ) -> Callable[[np.ndarray, Any, Any, Any], np.ndarray]:
     """Return ``step(x, current, q_laser, t_amb) -> x_new`` for a batch whose parameters are arrays
     of shape (n,) (or floats), with the state ``x`` of shape (3, n) in °C (rows T_c, T_m, T_h).
@@ -299,7 +303,7 @@ class PlantBatch:
     and ``th`` are views of it, replaced (never written in place) by every step.
     """
 
-    def __init__(self, params: list[PlantParams], dt: float = 0.01, substeps: int = 2) -> None:
+    def __init__(self, params: list[PlantParams], dt: float = 0.01, substeps: int = 1) -> None:
         if not params:
             raise ValueError("PlantBatch needs at least one module")
         junctions = {p.junction for p in params}
