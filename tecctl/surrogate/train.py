@@ -155,6 +155,9 @@ def fit_surrogate(ds: Dataset, variant: str = "pinn", budget: str | int = "100%"
     cfg = config or TrainConfig()
     if threads:
         torch.set_num_threads(int(threads))
+    # Late in training Adam's moments and the saturating tanh gradients go subnormal, which makes
+    # x86 CPUs several times slower per epoch; flushing them to zero changes no result we report.
+    torch.set_flush_denormal(True)
     names = feature_names(variant, lags)
     pool, val = train_val_split(ds.n)
     n_budget = parse_budget(budget, len(pool))
