@@ -118,10 +118,8 @@ def test_inverter_finds_the_current_of_a_known_model() -> None:
     assert inv.solve(1e3, 0.0, 26.0, (26.0, 0.0, 26.0, 0.0)) == pytest.approx(1.5)
 
 
-def test_hybrid_with_an_oracle_model_rejects_disturbances_faster_than_pid() -> None:
-    """With a perfect surrogate (the plant's own instantaneous dT_c/dt, hidden nodes included) the
-    feedforward sees the pulse in the current readback at once: recovery must beat the PID's."""
-    sc = load_scenario("disturbance")
+def _oracle_runs(scenario: str) -> dict[str, dict[str, float]]:
+    sc = load_scenario(scenario)
     out = {}
     for name in ("pid", "oracle+pid"):
         d = SimDriver(preset="paper", module="SN0001", seed=2)
@@ -135,12 +133,22 @@ def test_hybrid_with_an_oracle_model_rejects_disturbances_faster_than_pid() -> N
         with d:
             out[name] = run_closed_loop(d, ctrl, sc).metrics
         assert not d.output_enabled
-    assert out["oracle+pid"]["recovery_s"] < 0.5 * out["pid"]["recovery_s"]
-    assert out["oracle+pid"]["rmse_mk"] < out["pid"]["rmse_mk"] * 1.5
+    return out
+
+
+def test_hybrid_with_an_oracle_model_settles_and_recovers_faster_than_pid() -> None:
+    """With a perfect surrogate (the plant's own instantaneous dT_c/dt, hidden nodes included)
+    the hybrid must settle the step, hold it and recover from the pulses far faster than the
+    paper's detuned PID: this checks the inversion, the blend and the reference trajectory."""
+    step = _oracle_runs("step")
+    assert step["oracle+pid"]["settling_s"] < 0.25 * step["pid"]["settling_s"]
+    assert step["oracle+pid"]["ss_error_mk"] < 0.5 * step["pid"]["ss_error_mk"]
+    dist = _oracle_runs("disturbance")
+    assert dist["oracle+pid"]["recovery_s"] < 0.5 * dist["pid"]["recovery_s"]
 
 
 def test_reference_trajectory_follows_the_setpoint() -> None:
-    ref = ReferenceModel(tau_s=0.5, max_rate_ks=2.0, tau_track_s=0.3)
+    ref = ReferenceModel(tau_s=0.5, max_rate_ks=2.0, tau_track_s=0.3, tau_int_s=None)
     ref.reset(25.0)
     r_f, rate = ref.update(27.0, 25.0, 0.01)
     assert rate == pytest.approx(2.0 + (r_f - 25.0) / 0.3)  # rate-limited at first

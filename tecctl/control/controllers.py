@@ -167,30 +167,46 @@ class ReferenceModel:
     the trajectory's own slope plus a gentle pull of the measurement onto it::
 
         dr_f/dt = clip((r − r_f) / tau_s, −max_rate, +max_rate)
-        dT*/dt  = dr_f/dt + (r_f − T) / tau_track_s
+        e_f     = r_f − T
+        dT*/dt  = dr_f/dt + e_f / tau_track_s + ∫ e_f dt / (tau_track_s · tau_int_s)
 
-    The PID and the blend then act on the trajectory error r_f − T (a two-degree-of-freedom
-    design): the feedforward carries the planned transient, the PID only what the model misses.
-    At rest the desired rate is 0 K/s, i.e. the surrogate's holding current. Defaults: 0.5 s,
-    2 K/s, 0.3 s (chosen on the paper preset with an oracle model: faster pulls than 0.3 s
-    amplify the 2 mK sensor noise through the inversion).
+    The PID and the blend then act on the trajectory error e_f (a two-degree-of-freedom design):
+    the feedforward carries the planned transient, the PID what the model misses. The integral
+    pull (clamped to ±int_limit K/s) is what removes the offset that the paper's blend otherwise
+    leaves: at small error u = 0.8·u_ff + 0.2·u_fb, and a PID integrator still holding the old
+    operating point biases u for as long as Ki = 0.08 takes to forget it (minutes). At rest the
+    desired rate is 0 K/s, i.e. the surrogate's holding current. Defaults: 0.5 s, 2 K/s, 0.15 s,
+    2 s — chosen on the paper preset with an oracle model (the plant's own dT_c/dt): faster pulls
+    amplify the 2 mK sensor noise through the inversion, slower ones weaken disturbance rejection.
     """
 
-    def __init__(self, tau_s: float = 0.5, max_rate_ks: float = 2.0, tau_track_s: float = 0.3
-                 ) -> None:
+    def __init__(self, tau_s: float = 0.5, max_rate_ks: float = 2.0, tau_track_s: float = 0.15,
+                 tau_int_s: float | None = 2.0, int_limit_ks: float = 0.5) -> None:
         self.tau_s = tau_s
         self.max_rate_ks = max_rate_ks
         self.tau_track_s = tau_track_s
+        self.tau_int_s = tau_int_s
+        self.int_limit_ks = int_limit_ks
         self.r_f = 0.0
+        self.integral = 0.0
 
     def reset(self, temp: float) -> None:
         self.r_f = temp
+        self.integral = 0.0
 
     def update(self, setpoint: float, temp: float, dt: float) -> tuple[float, float]:
         """Advance the trajectory by ``dt``; returns (r_f, desired dT/dt)."""
         rate = min(max((setpoint - self.r_f) / self.tau_s, -self.max_rate_ks), self.max_rate_ks)
         self.r_f += rate * dt
-        return self.r_f, rate + (self.r_f - temp) / self.tau_track_s
+        e = self.r_f - temp
+        pull = e / self.tau_track_s
+        if self.tau_int_s is not None:
+            # integral pull: removes the offset a biased model (or the blend with a PID whose
+            # integrator still holds the old operating point) would leave
+            self.integral += e * dt / (self.tau_track_s * self.tau_int_s)
+            self.integral = min(max(self.integral, -self.int_limit_ks), self.int_limit_ks)
+            pull += self.integral
+        return self.r_f, rate + pull
 
 
 class HybridController(Controller):
