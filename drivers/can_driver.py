@@ -8,8 +8,9 @@ and at least every 100 ms; the board sends ``TEC_Status`` at 0x180 + node every 
 and sink temperature, actual current and voltage, status bits, error code, rolling counter) and
 turns its output off when commands stop for 500 ms.
 
-A status frame older than ``timeout`` (or one whose counter does not advance — a frozen board)
-is stale: :meth:`read` then raises :class:`~tecctl.errors.DriverTimeout`. A latched ``ErrorCode``
+:meth:`read` returns the newest status frame; one older than ``timeout`` is stale (so is a frame
+whose counter does not advance — a frozen board — which is ignored), and when no fresh frame comes
+within ``timeout`` more, :meth:`read` raises :class:`~tecctl.errors.DriverTimeout`. A latched ``ErrorCode``
 raises :class:`~tecctl.errors.DeviceError` with the meaning from the DBC; a failed sensor reads
 as NaN, which the base driver turns into a limit trip.
 
@@ -227,11 +228,13 @@ class CanDriver(Driver):
         if time.monotonic() - self._last_sent >= KEEPALIVE_S:
             self._send_command()  # keep the board's watchdog fed even if the setpoint is held
         self._drain()
-        if not self._latest_fresh or time.monotonic() - self._latest_rx > self.timeout:
+        # the newest status is used while it is younger than the timeout (a 100 Hz loop must
+        # not block on the board's 10 ms frame phase); an older one waits for a fresh frame
+        if self._latest is None or time.monotonic() - self._latest_rx > self.timeout:
             self._latest_fresh = False
             self._wait_status(time.monotonic() + self.timeout)
         now = time.monotonic()
-        if self._latest is None or not self._latest_fresh or now - self._latest_rx > self.timeout:
+        if self._latest is None or now - self._latest_rx > self.timeout:
             raise DriverTimeout(f"no fresh status frame (0x{self.status_id:03X}) from CAN node "
                                 f"{self.node} within {self.timeout:g} s")
         self._latest_fresh = False
