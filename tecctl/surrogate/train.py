@@ -156,7 +156,8 @@ def fit_surrogate(ds: Dataset, variant: str = "pinn", budget: str | int = "100%"
     if threads:
         torch.set_num_threads(int(threads))
     # Late in training Adam's moments and the saturating tanh gradients go subnormal, which makes
-    # x86 CPUs several times slower per epoch; flushing them to zero changes no result we report.
+    # x86 CPUs several times slower per epoch. Flushing them to zero only rounds values below
+    # ~1e-38 (a fit stays seeded and reproducible, but differs in the last bits from one without).
     torch.set_flush_denormal(True)
     names = feature_names(variant, lags)
     pool, val = train_val_split(ds.n)
