@@ -159,17 +159,24 @@ class Driver(ABC):
         return self._setpoint
 
     def read(self) -> Sample:
-        """Read one sample; trips (output off, :class:`LimitTrip`) outside the Tc window."""
+        """Read one sample; trips (output off, :class:`LimitTrip`) outside the Tc window, on a
+        current beyond the limit, or on a reading that is not a number."""
         self._require_open()
         s = self._read()
-        if not (self.limits.tc_min_c <= s.tc <= self.limits.tc_max_c):
+        reason = None
+        if not (math.isfinite(s.tc) and math.isfinite(s.current)):
+            reason = f"board reports a non-numeric reading (Tc={s.tc}, I={s.current})"
+        elif not (self.limits.tc_min_c <= s.tc <= self.limits.tc_max_c):
             reason = (f"cold side {s.tc:.3f} °C outside the window "
                       f"[{self.limits.tc_min_c:g}, {self.limits.tc_max_c:g}] °C")
-            self.disable_output()
+        elif abs(s.current) > 1.1 * self.limits.current_a + 0.01:
+            reason = f"board reports {s.current:.3f} A beyond the {self.limits.current_a:g} A limit"
+        if reason is not None:
+            try:
+                self.disable_output()
+            except DriverError as exc:  # the trip is what the user must hear about
+                log.warning("could not disable the output after a trip: %s", exc)
             raise LimitTrip(reason)
-        if abs(s.current) > 1.1 * self.limits.current_a + 0.01:
-            self.disable_output()
-            raise LimitTrip(f"board reports {s.current:.3f} A beyond the {self.limits.current_a:g} A limit")
         return s
 
     def start_run(self, initial_tc: float | None = None) -> None:
