@@ -16,6 +16,7 @@ from tecctl.control.controllers import (
     LagHistory,
     PidController,
     ReferenceModel,
+    RowModel,
     SurrogateInverter,
     blend_weights,
     make_controller,
@@ -110,12 +111,19 @@ def test_inverter_finds_the_current_of_a_known_model() -> None:
     def model(rows: np.ndarray) -> np.ndarray:
         return onenode_dtdt(p, rows[:, 1], rows[:, 2])
 
-    inv = SurrogateInverter(model, 1.5)
+    inv = SurrogateInverter(1.5)
+    hist = LagHistory(0.5, 0.01)
+    hist.reset(26.0, 0.0)
+    rm = RowModel(model)
+
+    def f(u: np.ndarray) -> np.ndarray:
+        return rm.rates(u, 0.0, 26.0, hist)
+
     for target in (-2.0, 0.0, 1.5):
-        u = inv.solve(target, 0.0, 26.0, (26.0, 0.0, 26.0, 0.0))
+        u = inv.solve(target, f)
         assert onenode_dtdt(p, 26.0, u) == pytest.approx(target, abs=2e-3)
     # unreachable target saturates at the bound closest to it
-    assert inv.solve(1e3, 0.0, 26.0, (26.0, 0.0, 26.0, 0.0)) == pytest.approx(1.5)
+    assert inv.solve(1e3, f) == pytest.approx(1.5)
 
 
 def _oracle_runs(scenario: str) -> dict[str, dict[str, float]]:
@@ -199,3 +207,14 @@ def test_control_cli_trip_keeps_the_log(tmp_path) -> None:
     log = load_log(tmp_path / "trip", allow_incomplete=True)
     assert not log.meta["complete"] and "limit trip" in log.meta["end_reason"].lower()
     assert log.n_samples > 100
+
+
+def test_lag_history_period_means() -> None:
+    h = LagHistory(0.5, 0.01)
+    h.reset(0.0, 0.0)
+    for k in range(1, 201):
+        h.push(float(k), float(k))
+    t1, u1, t2, u2 = h.lagged_mean_u()
+    assert t1 == 150.0 and t2 == 100.0
+    assert u1 == pytest.approx(np.mean(np.arange(151, 201)))  # the last 50 periods
+    assert u2 == pytest.approx(np.mean(np.arange(101, 151)))

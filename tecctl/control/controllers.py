@@ -105,55 +105,109 @@ class LagHistory:
         self.u[self.pos] = current
 
     def lagged(self) -> tuple[float, float, float, float]:
-        """(T(t−Δ), u(t−Δ), T(t−2Δ), u(t−2Δ))."""
+        """(T(t−Δ), u(t−Δ), T(t−2Δ), u(t−2Δ)), point samples."""
         i1 = (self.pos - self.k) % self.size
         i2 = (self.pos - 2 * self.k) % self.size
         return float(self.t[i1]), float(self.u[i1]), float(self.t[i2]), float(self.u[i2])
+
+    def lagged_mean_u(self) -> tuple[float, float, float, float]:
+        """(T(t−Δ), mean u over [t−Δ, t), T(t−2Δ), mean u over [t−2Δ, t−Δ)) — the u inputs as a
+        surrogate trained on period-mean currents sees them. The newest entry is the current
+        that was held over the period ending now, so [t−Δ, t) is the last k entries."""
+        i1 = (self.pos - self.k) % self.size
+        i2 = (self.pos - 2 * self.k) % self.size
+        idx = (self.pos - np.arange(2 * self.k)) % self.size
+        u1 = float(self.u[idx[: self.k]].mean())
+        u2 = float(self.u[idx[self.k:]].mean())
+        return float(self.t[i1]), u1, float(self.t[i2]), u2
 
 
 RawModel = Callable[[np.ndarray], np.ndarray]
 
 
-class SurrogateInverter:
-    """Finds the current within ±limit whose predicted dT/dt equals a target.
+class RateModel(ABC):
+    """What the feedforward inverts: the predicted *future* dT_c/dt (K/s) for candidate currents
+    ``u`` (shape (n,)) held from now on, given the present measurement and the loop's history."""
 
-    The surrogate is a function of raw rows [t, T, u, T−Δ, u−Δ, T−2Δ, u−2Δ] of shape (n, 7) -> (n,)
-    dT/dt (K/s). The search is a bisection vectorised into ``rounds`` batched evaluations of
-    ``points`` candidates each (2 × 33 points ≈ 10 bisection levels, in two numpy calls instead of
-    ten), then linear interpolation inside the final bracket. Where the prediction is not
-    monotonic, the crossing nearest the previous solution is taken; with no crossing the bound
-    closest to the target is.
+    lag_s: float = 0.5
+
+    @abstractmethod
+    def rates(self, u: np.ndarray, t: float, temp: float, history: LagHistory) -> np.ndarray: ...
+
+
+class RowModel(RateModel):
+    """A function of raw rows [t, T, u, T−Δ, u−Δ, T−2Δ, u−2Δ] (n, 7) -> (n,) whose output *is*
+    the instantaneous dT/dt (point lags). Used for oracle and one-node feedforwards."""
+
+    def __init__(self, fn: RawModel, lag_s: float = 0.5) -> None:
+        self.fn = fn
+        self.lag_s = lag_s
+        self._rows = np.zeros((0, 7))
+
+    def rates(self, u: np.ndarray, t: float, temp: float, history: LagHistory) -> np.ndarray:
+        if self._rows.shape[0] != len(u):
+            self._rows = np.zeros((len(u), 7))
+        rows = self._rows
+        rows[:, 0], rows[:, 1], rows[:, 2] = t, temp, u
+        rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6] = history.lagged()
+        return np.asarray(self.fn(rows))
+
+
+class SurrogateRateModel(RateModel):
+    """A ``tecctl fit`` artifact (its numpy predictor) as a feedforward model.
+
+    The surrogate was trained on the *central* difference (T(t+Δ) − T(t−Δ)) / 2Δ, the mean slope
+    over [t−Δ, t+Δ], half of which is already past. The future slope the controller can still
+    change is therefore 2·ŷ − (T(t) − T(t−Δ))/Δ, and that is what is inverted. Its u inputs are
+    period means when the artifact says ``u_mode = mean`` (the lags then come from
+    :meth:`LagHistory.lagged_mean_u`), point values otherwise.
     """
 
-    def __init__(self, model: RawModel, limit_a: float = 1.5, points: int = 33, rounds: int = 2
-                 ) -> None:
-        self.model = model
+    def __init__(self, predictor: Any) -> None:
+        self.p = predictor
+        self.lag_s = float(getattr(predictor, "lag_s", 0.5))
+        self.central = str(predictor.meta.get("target_stencil", "central")) == "central"
+        self.mean_u = getattr(predictor, "u_mode", "point") == "mean"
+        self.variant = predictor.variant
+
+    def rates(self, u: np.ndarray, t: float, temp: float, history: LagHistory) -> np.ndarray:
+        t1, u1, t2, u2 = history.lagged_mean_u() if self.mean_u else history.lagged()
+        y = self.p.dtdt(t=t, T=temp, u=u, T_lag1=t1, u_lag1=u1, T_lag2=t2, u_lag2=u2)
+        if self.central:
+            return 2.0 * y - (temp - t1) / self.lag_s
+        return np.asarray(y)
+
+
+class SurrogateInverter:
+    """Finds the current within ±limit whose predicted future dT/dt equals a target.
+
+    A bisection vectorised into ``rounds`` batched evaluations of ``points`` candidates each
+    (2 × 33 points ≈ 10 bisection levels, in two numpy calls instead of ten), then linear
+    interpolation inside the final bracket. Where the prediction is not monotonic, the crossing
+    nearest the previous solution is taken; with no crossing the bound closest to the target is.
+    """
+
+    def __init__(self, limit_a: float = 1.5, points: int = 33, rounds: int = 2) -> None:
         self.limit_a = limit_a
         self.points = points
         self.rounds = rounds
-        self._rows = np.zeros((points, 7))
         self.last_u = 0.0
 
-    def solve(self, target: float, t: float, temp: float, lags: tuple[float, float, float, float]
-              ) -> float:
-        rows = self._rows
-        rows[:, 0] = t
-        rows[:, 1] = temp
-        rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6] = lags
+    def solve(self, target: float, f: Callable[[np.ndarray], np.ndarray]) -> float:
         lo, hi = -self.limit_a, self.limit_a
+        f_lo = f_hi = 0.0
         for _ in range(self.rounds):
             grid = np.linspace(lo, hi, self.points)
-            rows[:, 2] = grid
-            f = self.model(rows) - target
-            s = np.signbit(f)
+            r = f(grid) - target
+            s = np.signbit(r)
             cross = np.flatnonzero(s[1:] != s[:-1])
             if cross.size == 0:
-                u = float(grid[int(np.argmin(np.abs(f)))])
+                u = float(grid[int(np.argmin(np.abs(r)))])
                 self.last_u = u
                 return u
             j = int(cross[np.argmin(np.abs(grid[cross] - self.last_u))])
             lo, hi = float(grid[j]), float(grid[j + 1])
-            f_lo, f_hi = float(f[j]), float(f[j + 1])
+            f_lo, f_hi = float(r[j]), float(r[j + 1])
         u = lo + (hi - lo) * f_lo / (f_lo - f_hi) if f_lo != f_hi else 0.5 * (lo + hi)
         self.last_u = u
         return u
@@ -212,15 +266,16 @@ class ReferenceModel:
 class HybridController(Controller):
     """u = a_ff·u_ff + a_fb·u_fb (paper section 3.3), on the trajectory of :class:`ReferenceModel`."""
 
-    def __init__(self, model: RawModel, name: str, gains: Gains | None = None, lag_s: float = 0.5,
+    def __init__(self, model: RateModel | RawModel, name: str, gains: Gains | None = None,
                  dt: float = 0.01, reference: ReferenceModel | None = None) -> None:
         super().__init__()
         g = gains or Gains()
         self.name = name
         self.limit_a = g.limit_a
+        self.model = model if isinstance(model, RateModel) else RowModel(model)
         self.pid = PID(g.kp, g.ki, g.kd, limit_a=g.limit_a, separation_band_k=g.separation_band_k)
-        self.inverter = SurrogateInverter(model, g.limit_a)
-        self.history = LagHistory(lag_s, dt)
+        self.inverter = SurrogateInverter(g.limit_a)
+        self.history = LagHistory(self.model.lag_s, dt)
         self.reference = reference or ReferenceModel()
         self.t = 0.0
 
@@ -237,7 +292,8 @@ class HybridController(Controller):
         self.history.push(measurement, current)
         self.t += dt
         r_f, target = self.reference.update(setpoint, measurement, dt)
-        u_ff = self.inverter.solve(target, self.t, measurement, self.history.lagged())
+        t, hist, model = self.t, self.history, self.model
+        u_ff = self.inverter.solve(target, lambda u: model.rates(u, t, measurement, hist))
         u_fb = float(self.pid.update(r_f, measurement, dt))
         a_ff, a_fb = blend_weights(abs(r_f - measurement))
         u = float(np.clip(a_ff * u_ff + a_fb * u_fb, -self.limit_a, self.limit_a))
@@ -262,6 +318,5 @@ def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gain
         key = name.split("+")[0]
         if key not in models:
             raise ConfigError(f"controller {name!r} needs a {key.upper()} model (--model DIR)")
-        m = models[key]
-        return HybridController(m.predict_raw, name, gains, lag_s=getattr(m, "lag_s", 0.5), dt=dt)
+        return HybridController(SurrogateRateModel(models[key]), name, gains, dt=dt)
     raise ConfigError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
