@@ -351,7 +351,7 @@ def test_fit_cli_both_and_table(runner: CliRunner, sweep: Path, tmp_path: Path) 
     res = runner.invoke(app, ["fit", str(sweep), "--budget", "100", "--model", "both", "--out",
                               str(out), "--max-epochs", "2", "--threads", "1"])
     assert res.exit_code == 0, res.output
-    assert "R²" in res.stdout and "physics R²" in res.stdout
+    assert "R²" in res.stdout and "phys R²" in res.stdout and "0." in res.stdout
     found = find_models(out)
     assert set(found) == {"pinn", "nn"}
     assert load_model(found["nn"]).meta["architecture"]["parameters"] == 75_393

@@ -101,22 +101,24 @@ def fit(
 
 
 def _table(results: dict[str, Any], truth: bool) -> None:
-    t = Table(title="validation set")
-    cols = ["model", "N", "MSE", "RMSE (K/s)", "MAE (K/s)", "R²", "|correction|", "physics R²"]
+    from rich import box
+
+    t = Table(title="validation set (RMSE, MAE, |corr| in K/s; R² true: noise-free target)",
+              box=box.SIMPLE_HEAD, padding=(0, 1))
+    cols = ["model", "N", "MSE", "RMSE", "MAE", "R²", "|corr|", "phys R²"]
     if truth:
-        cols += ["R² (noise-free)"]
-    cols += ["epochs", "fit (s)"]
+        cols += ["R² true"]
     for c in cols:
-        t.add_column(c, justify="left" if c == "model" else "right")
+        t.add_column(c, justify="left" if c == "model" else "right", no_wrap=True)
     for v, r in results.items():
         m = r["metrics"]
         row = [v, str(r["budget"]["n"]), f"{m['mse']:.4f}", f"{m['rmse_ks']:.4f}",
-               f"{m['mae_ks']:.4f}", f"{m['r2']:.4f}", f"{m['mean_abs_correction_ks']:.3f}",
+               f"{m['mae_ks']:.4f}", f"{m['r2']:.4f}", f"{m['mean_abs_correction_ks']:.2f}",
                f"{m['physics_r2']:.4f}"]
         if truth:
             row.append(f"{m['r2_true']:.4f}")
-        row += [str(r["epochs"]), f"{m['fit_time_s']:.1f}"]
         t.add_row(*row)
     out_console.print(t)
     for v, r in results.items():
-        out_console.print(f"wrote {v} model to {r['path']}")
+        out_console.print(f"wrote {v} model to {r['path']} ({r['epochs']} epochs, best "
+                          f"{r['best_epoch']}, {r['metrics']['fit_time_s']:.1f} s)")
