@@ -126,9 +126,29 @@ def test_decimated_simulation_matches_fine_plant(preset: str) -> None:
     cur = np.repeat(rng.uniform(-0.5, 0.5, 30), 10)
     fast = ThreeNodePlant(p, dt=0.01)
     fast.reset(27.0)
+    hidden0 = (np.array([fast.state.tm]), np.array([fast.state.th]))  # at rest: I = 0
     ref = []
     for i in cur:
         ref.append(fast.step(float(i), 0.1).tc)
-    sim = simulate_batch(p, np.array([27.0]), cur[:, None], 0.1, choose_substeps(p, 0.1))[:, 0]
+    sim = simulate_batch(p, np.array([27.0]), cur[:, None], 0.1, choose_substeps(p, 0.1),
+                         hidden0=hidden0)[:, 0]
     err = np.abs(sim - np.array(ref))  # a violent drive: the node swings by tens of kelvin
     assert np.max(err) < 1.5e-3 and np.sqrt(np.mean(err**2)) < 3e-4
+
+
+def test_runs_start_settled_as_the_simulator_parks_them() -> None:
+    """The initial hidden state of each simulated run is what SimDriver.start_run sets: the
+    steady state of the holding current, or rest around a pinned Tc where none holds it."""
+    from tecctl.estimate.greybox import _settled_hidden
+    from tecctl_drivers.sim import SimDriver
+
+    tcs = [16.0, 19.0, 25.0, 31.0, 36.0, 40.0]
+    drv = SimDriver(preset="paper", module="SN0001")
+    want = []
+    with drv:
+        for tc in tcs:
+            drv.start_run(tc)
+            want.append((drv.plant.state.tm, drv.plant.state.th))
+    tm, th = _settled_hidden(drv.params, np.array(tcs))
+    assert np.allclose(tm, [w[0] for w in want], atol=1e-6)
+    assert np.allclose(th, [w[1] for w in want], atol=1e-6)

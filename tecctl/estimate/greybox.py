@@ -7,11 +7,16 @@ derivatives and the hidden nodes are never needed as data.
 
 Choices, and why:
 
-* **Initial state.** Every run of a sweep starts at rest (the driver parks the module at the run's
-  initial cold-side temperature with the output off). Each simulated run therefore starts with
-  ``Tc`` = the first measured ``Tc`` and the hidden nodes ``Tm``, ``Th`` *at rest given that Tc*
-  under the candidate parameters (the m and h balances solved with ``Tc`` pinned and ``I = 0``;
-  exactly what :meth:`ThreeNodePlant.reset` does). No per-run initial states are estimated.
+* **Initial state.** Every run of a sweep starts settled at its initial cold-side temperature:
+  on ``sim`` the driver puts the module in the steady state that the holding current keeps at the
+  run's ``initial_tc`` (:meth:`SimDriver.start_run`), or, where no current within
+  :func:`~tecctl.plant.threenode.holding_current`'s bracket ``HOLD_BRACKET_A`` holds it, the
+  hidden nodes at rest (I = 0) around a pinned cold side; a board held at its start by its own
+  loop is in the first state too. Each simulated run therefore starts with ``Tc`` = the first
+  measured ``Tc`` and ``Tm``, ``Th`` of that settled state *under the candidate parameters*
+  (a batched Newton solve of the three balances for (I, Tm, Th) with ``Tc`` pinned). No per-run
+  initial states are estimated. (Assuming rest everywhere instead costs ~80 mK of free-run
+  validation error on the paper preset's calibration sweep: runs start up to 15 K from ambient.)
 * **Speed.** All runs (or budget segments) are simulated at once as padded numpy arrays; the
   finite-difference Jacobian is simulated as one more batch axis (parameters x runs), so one
   Jacobian costs about one simulation. Integration runs at the sample period with
@@ -28,7 +33,7 @@ Choices, and why:
   temperature-coefficient shapes ``alpha_k1/k2``, ``r_k1/k2``. The report lists singular values,
   per-parameter standard errors and the directions judged unidentifiable.
 * **Budget.** A budget is a fraction of the sweep's samples, taken as contiguous segments: run
-  prefixes (which start at rest, so their initial state is known) from runs drawn by ``seed``.
+  prefixes (which start settled, so their initial state is known) from runs drawn by ``seed``.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ from scipy.optimize import least_squares
 
 from tecctl.log.loader import SweepLog
 from tecctl.plant.params import PlantParams, get_preset, module_params
-from tecctl.plant.threenode import make_stepper, time_constants
+from tecctl.plant.threenode import make_rhs, make_stepper, time_constants
 
 #: parameters fitted in log space (relative), in this order
 LOG_PARAMS = ("c_c", "c_m", "c_h", "g_cm", "g_mh", "g_ch", "g_ha", "r_ref", "q_laser")
@@ -114,20 +119,60 @@ def _rest_hidden(p: PlantParams, tc: Any) -> tuple[Any, Any]:
     return tm, th
 
 
+HOLD_BRACKET_A = (-1.5, 0.5)  # threenode.holding_current's bracket (what the simulator uses)
+
+
+def _settled_hidden(p: PlantParams, tc: Any, bracket: tuple[float, float] = HOLD_BRACKET_A,
+                    iters: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """(Tm, Th) of the steady state that holds the cold node at ``tc`` (arrays broadcast; ``p``
+    may hold arrays): Newton on (I, Tm, Th) with Tc pinned, all elements at once. Where the
+    holding current falls outside ``bracket`` (or the solve fails) the hidden nodes are at rest
+    around the pinned Tc instead, as the simulator's ``start_run`` does."""
+    rhs = make_rhs(p)
+    tm_r, th_r = _rest_hidden(p, tc)
+    tc = np.asarray(tc, dtype=float)
+    shape = np.broadcast_shapes(tc.shape, np.shape(tm_r))
+    tc = np.broadcast_to(tc, shape)
+    z = np.stack([np.zeros(shape), np.broadcast_to(tm_r, shape), np.broadcast_to(th_r, shape)],
+                 axis=-1)
+    q, ta = p.q_laser, p.t_amb
+    scale = [p.c_c, p.c_m, p.c_h]
+
+    def f(z: np.ndarray) -> np.ndarray:
+        d = rhs(tc, z[..., 1], z[..., 2], z[..., 0], q, ta)
+        return np.stack([np.broadcast_to(d[k] * scale[k], shape) for k in range(3)], axis=-1)
+
+    eye = 1e-6 * np.eye(3)
+    with np.errstate(all="ignore"):
+        for _ in range(iters):
+            fz = f(z)
+            jac = np.stack([(f(z + eye[k]) - fz) / 1e-6 for k in range(3)], axis=-1)
+            try:
+                dz = np.linalg.solve(jac, -fz[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                break
+            z = z + np.clip(dz, -50.0, 50.0)
+        ok = (np.isfinite(z).all(axis=-1) & (np.abs(f(z)).max(axis=-1) < 1e-9)
+              & (z[..., 0] >= bracket[0]) & (z[..., 0] <= bracket[1]))
+    tm = np.where(ok, z[..., 1], np.broadcast_to(tm_r, shape))
+    th = np.where(ok, z[..., 2], np.broadcast_to(th_r, shape))
+    return tm, th
+
+
 def simulate_batch(p: PlantParams, tc0: np.ndarray, current: np.ndarray, dt: float,
                    substeps: int = 1, hidden0: tuple[Any, Any] | None = None) -> np.ndarray:
     """Free-run the model over ``current`` (n_steps, n_runs) from ``tc0`` (n_runs,).
 
     ``p`` may hold floats or arrays of shape (n_batch, 1) (a batch of parameter sets, e.g. the
     columns of a finite-difference Jacobian); the result is Tc at t_1..t_n of shape
-    (n_steps, n_runs) or (n_steps, n_batch, n_runs). Hidden nodes start at rest given ``tc0``
-    unless ``hidden0`` gives them.
+    (n_steps, n_runs) or (n_steps, n_batch, n_runs). Hidden nodes start settled at ``tc0``
+    (:func:`_settled_hidden`) unless ``hidden0`` gives them.
     """
     step = make_stepper(p, dt, substeps)
     shape = np.broadcast_shapes(np.shape(tc0), *(np.shape(v) for k, v in p.to_dict().items()
                                                   if k != "junction"))
     tc = np.broadcast_to(tc0, shape).astype(float)
-    tm, th = _rest_hidden(p, tc) if hidden0 is None else hidden0
+    tm, th = _settled_hidden(p, tc) if hidden0 is None else hidden0
     tm = np.broadcast_to(tm, shape).astype(float)
     th = np.broadcast_to(th, shape).astype(float)
     out = np.empty((current.shape[0], *shape))
@@ -430,8 +475,9 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
     fit = {
         "method": "output-error least squares (scipy trf, soft_l1, f_scale 3 sigma), batched "
                   "finite-difference Jacobian",
-        "initial_state": "Tc = first measured Tc; Tm, Th at rest given it (I = 0) under the "
-                         "candidate parameters",
+        "initial_state": "Tc = first measured Tc; Tm, Th of the steady state holding it "
+                         "(holding current within HOLD_BRACKET_A, else at rest with I = 0) "
+                         "under the candidate parameters",
         "prior": prior if isinstance(prior, str) else "custom",
         "substeps": ns, "integration_dt_s": dt / ns,
         "segments": [[s.run, s.length] for s in segments], "holdout_runs": holdout,
