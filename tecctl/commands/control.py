@@ -43,7 +43,8 @@ def _fmt(v: Any) -> str:
 def metrics_table(title: str, rows: dict[str, dict[str, Any]]) -> Table:
     from tecctl.control.metrics import METRIC_COLUMNS
 
-    present = [(k, h) for k, h in METRIC_COLUMNS if any(k in r for r in rows.values())]
+    cols = [*METRIC_COLUMNS, ("compute_p50_ms", "Compute p50 (ms)")]
+    present = [(k, h) for k, h in cols if any(k in r for r in rows.values())]
     t = Table(title=title)
     t.add_column("controller")
     for _, h in present:
@@ -164,11 +165,11 @@ def control(
                         "controllers": rows})
         else:
             out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
-            first = next(iter(results.values())).timing()
-            out_console.print(f"[dim]scored on {rows[names[0]]['scored_on']}; compute per cycle "
-                              f"p50 {first['compute_p50_ms']:.3f} ms, p99 "
-                              f"{first['compute_p99_ms']:.3f} ms; overruns "
-                              f"{int(first['overruns'])}[/]")
+            worst = max(results.values(), key=lambda r: r.timing()["jitter_p99_ms"]).timing()
+            out_console.print(f"[dim]scored on {rows[names[0]]['scored_on']}; cycle-start jitter "
+                              f"p50 {worst['jitter_p50_ms']:.3f} ms, p99 "
+                              f"{worst['jitter_p99_ms']:.3f} ms; overruns "
+                              f"{sum(int(r.overruns) for r in results.values())}[/]")
 
 
 def load_models(model: Path | None, needs: set[str]) -> dict[str, Any]:

@@ -5,6 +5,8 @@
 - ``is-pid``    the same with integral separation (integrator only inside ±``band`` K)
 - ``nn+pid``    u = a_ff·u_ff + a_fb·u_fb with u_ff from inverting the NN surrogate
 - ``pinn+pid``  the same with the residual-correction PINN (the paper's proposal)
+- ``ukf+ff+pid``, ``ekf+ff+pid``  a Kalman estimator in the loop: feedforward from the identified
+  three-node model at the estimated state, PID on filtered Tc (:mod:`tecctl.control.estimated`)
 
 The blend (paper section 3.3): a_fb = 0.8 for |e| > 1.0 K, a_ff = 0.8 for |e| < 0.05 K, linear
 in between, a_ff + a_fb = 1; the PID integrator is separated while the error is large.
@@ -229,12 +231,14 @@ class ReferenceModel:
     pull (clamped to ±int_limit K/s) is what removes the offset that the paper's blend otherwise
     leaves: at small error u = 0.8·u_ff + 0.2·u_fb, and a PID integrator still holding the old
     operating point biases u for as long as Ki = 0.08 takes to forget it (minutes). At rest the
-    desired rate is 0 K/s, i.e. the surrogate's holding current. Defaults: 0.5 s, 2 K/s, 0.15 s,
-    2 s — chosen on the paper preset with an oracle model (the plant's own dT_c/dt): faster pulls
-    amplify the 2 mK sensor noise through the inversion, slower ones weaken disturbance rejection.
+    desired rate is 0 K/s, i.e. the surrogate's holding current. Defaults: 0.25 s, 4 K/s, 0.07 s,
+    2 s — chosen on the paper preset (module SN0001, full-budget PINN) from a small grid over
+    (0.15-0.5 s, 2-6 K/s, 0.07-0.15 s, 1.5-2 s): faster pulls amplify the 2 mK sensor noise
+    through the inversion (p-p 3.3 -> 4.3 mK), slower ones weaken disturbance rejection (peak
+    153 -> 257 mK) and slow the settling (1.2 -> 2.4 s).
     """
 
-    def __init__(self, tau_s: float = 0.5, max_rate_ks: float = 2.0, tau_track_s: float = 0.15,
+    def __init__(self, tau_s: float = 0.25, max_rate_ks: float = 4.0, tau_track_s: float = 0.07,
                  tau_int_s: float | None = 2.0, int_limit_ks: float = 0.5) -> None:
         self.tau_s = tau_s
         self.max_rate_ks = max_rate_ks
@@ -301,7 +305,7 @@ class HybridController(Controller):
         return u
 
 
-CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid")
+CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid", "ukf+ff+pid", "ekf+ff+pid")
 
 
 def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gains | None = None,
@@ -319,4 +323,8 @@ def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gain
         if key not in models:
             raise ConfigError(f"controller {name!r} needs a {key.upper()} model (--model DIR)")
         return HybridController(SurrogateRateModel(models[key]), name, gains, dt=dt)
+    if name in ("ukf+ff+pid", "ekf+ff+pid"):  # tecctl.control.estimated (models["greybox"])
+        from tecctl.control.estimated import make_estimated_controller
+
+        return make_estimated_controller(name, models, gains, dt=dt)
     raise ConfigError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
