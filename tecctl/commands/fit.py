@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -35,12 +36,19 @@ def fit(
         help="How u is decimated: mean (over the held 0.5 s period) or point (the instant).")
                             ] = "mean",
     force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
+    no_greybox: Annotated[bool, typer.Option(
+        "--no-greybox", help="Skip identifying the three-node grey-box model (for `tecctl control "
+                             "--estimator`; it costs seconds).")] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Fit the surrogate dT/dt = f_physics(T, u) + g(x) of one module on a data budget.
 
     The sweep is decimated to 0.5 s, lagged (Δ = 0.5 s) and split 80/20 with a fixed seed; the
     validation 20 % is never used for fitting. Metrics are on that validation set.
+
+    Unless --no-greybox, the three-node grey-box model is identified from the same sweep on the
+    same budget fraction (contiguous run prefixes, seeded by --seed; 20 % of the runs held out for
+    its free-run validation) and stored as the "greybox" entry of each model's meta.json.
     """
     with error_edge():
         if model not in MODEL_CHOICES:
@@ -53,8 +61,10 @@ def fit(
         from tecctl.surrogate.artifact import prepare_out
         from tecctl.surrogate.features import build_dataset, parse_budget, train_val_split
 
-        ds = build_dataset(load_log(log), u_mode=u_decimation)
-        parse_budget(budget, len(train_val_split(ds.n)[0]))  # fail fast, before touching --out
+        sweep = load_log(log)
+        ds = build_dataset(sweep, u_mode=u_decimation)
+        pool_n = len(train_val_split(ds.n)[0])
+        n_budget = parse_budget(budget, pool_n)  # fail fast, before touching --out
         if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
             raise ConfigError(f"output {out} exists and is not empty (use --force to overwrite)")
 
@@ -65,6 +75,8 @@ def fit(
         variants = ["pinn", "nn"] if model == "both" else [model]
         prepare_out(out, force)
         cfg = TrainConfig(max_epochs=max_epochs)
+        greybox, gb_summary = (None, None) if no_greybox else _identify(sweep, n_budget / pool_n,
+                                                                        seed)
         results: dict[str, Any] = {}
         for v in variants:
             dest = out / v if model == "both" else out
@@ -82,7 +94,7 @@ def fit(
                 res = fit_surrogate(ds, v, budget, seed=seed, lags=not no_lags, config=cfg,
                                     progress=show, threads=threads)
                 bar.update(task, completed=max_epochs)
-            save_model(res, dest, force=True)
+            save_model(res, dest, force=True, greybox=greybox)
             written: list[str] = []
             if plots is not None:
                 from tecctl.surrogate.plots import fit_plots
@@ -93,11 +105,55 @@ def fit(
                           "epochs": res.history["epochs"], "best_epoch": res.history["best_epoch"],
                           "metrics": res.metrics, "plots": written}
         summary = {"log": str(log), "out": str(out), "module": ds.source.get("module"),
-                   "seed": seed, "lags": not no_lags, "models": results}
+                   "seed": seed, "lags": not no_lags, "models": results, "greybox": gb_summary}
         if json_out:
             print_json(summary)
             return
         _table(results, ds.y_true is not None)
+        if gb_summary is not None and gb_summary.get("ok"):
+            out_console.print(
+                f"grey-box three-node model: free-run validation RMSE "
+                f"{gb_summary['validation_rmse_mk']:.2f} mK on {gb_summary['holdout_runs']} "
+                f"held-out runs, {100 * gb_summary['fraction_used']:.1f} % of the sweep in "
+                f"{gb_summary['segments']} segments, {gb_summary['fit_time_s']:.1f} s")
+
+
+def _identify(sweep: Any, fraction: float, seed: int) -> tuple[dict[str, Any] | None,
+                                                                 dict[str, Any]]:
+    """Identify the grey-box model on ``fraction`` of the sweep: (the artifact's entry, the
+    report). Failure or parameters at their bounds is a one-line warning, never an error."""
+    import math
+    import time
+
+    from tecctl.estimate.greybox import identify
+
+    t0 = time.perf_counter()
+    try:
+        res = identify(sweep, budget=None if fraction >= 1.0 else fraction, seed=seed)
+    except (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        err_console.print(f"warning: grey-box identification failed ({exc}); stored none")
+        return None, {"ok": False, "error": str(exc)}
+    took = time.perf_counter() - t0
+    fit, ident = res.fit, res.identifiability
+    if fit.get("at_bounds"):
+        err_console.print(f"warning: grey-box parameters at their bounds: "
+                          f"{', '.join(fit['at_bounds'])} (the sweep may not excite them)")
+    elif not math.isfinite(res.validation_rmse_mk):
+        err_console.print("warning: grey-box model not validated (no held-out run in this sweep)")
+    summary = {
+        "ok": True, "validation_rmse_mk": res.validation_rmse_mk,
+        "validation_rmse_truth_mk": fit.get("validation_rmse_truth_mk"),
+        "train_rmse_mk": fit.get("train_rmse_mk"), "fraction_used": res.fraction_used,
+        "segments": len(fit.get("segments", [])), "holdout_runs": len(fit.get("holdout_runs", [])),
+        "fixed": sorted(ident.get("fixed", {})),
+        "regularised": ident.get("regularised", {}).get("weakly_identified", []),
+        "prior_sigma_log": ident.get("regularised", {}).get("sigma_log"),
+        "unidentifiable_directions": ident.get("all_params", {}).get(
+            "unidentifiable_directions", []),
+        "at_bounds": fit.get("at_bounds", []), "param_errors": res.param_errors,
+        "params": res.params.to_dict(), "fit_time_s": took,
+    }
+    return res.to_dict(), summary
 
 
 def _table(results: dict[str, Any], truth: bool) -> None:

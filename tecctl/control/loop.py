@@ -42,6 +42,9 @@ class LoopResult:
     compute_s: np.ndarray
     overruns: int
     metrics: dict[str, Any] = field(default_factory=dict)
+    #: a controller's estimates of the hidden nodes (``.last["tm_est"]``, ``["th_est"]``), if any
+    tm_est: np.ndarray | None = None
+    th_est: np.ndarray | None = None
 
     def timing(self) -> dict[str, float]:
         j, c = np.abs(self.jitter_s), self.compute_s
@@ -77,7 +80,8 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     meas, cur, sp, uff, ufb = (np.empty(n) for _ in range(5))
     jit, comp = np.empty(n), np.empty(n)
     truth = np.full((n, 3), np.nan)
-    has_truth = False
+    est = np.full((n, 2), np.nan)
+    has_truth = has_est = False
     overruns = 0
 
     hold = settle_plant(driver, scenario.initial_tc)
@@ -125,6 +129,9 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
         uff[k] = controller.last.get("u_ff", 0.0)
         ufb[k] = controller.last.get("u_fb", u)
         jit[k] = start - target
+        if "tm_est" in controller.last:
+            has_est = True
+            est[k] = (controller.last["tm_est"], controller.last["th_est"])
         if s.truth is not None:
             has_truth = True
             truth[k] = (s.truth["tc"], s.truth["tm"], s.truth["th"])
@@ -140,8 +147,13 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
         writer.end_run()
     res = LoopResult(t_arr, meas, truth[:, 0] if has_truth else None,
                      truth[:, 1] if has_truth else None, truth[:, 2] if has_truth else None,
-                     sp, cur, uff, ufb, jit, comp, overruns)
+                     sp, cur, uff, ufb, jit, comp, overruns,
+                     tm_est=est[:, 0] if has_est else None, th_est=est[:, 1] if has_est else None)
     scored = res.tc_true if res.tc_true is not None else meas
     res.metrics = compute_metrics(t_arr, scored, scenario)
+    if has_est and res.tm_true is not None and res.th_true is not None:
+        # hidden-node estimation error against the simulator's true nodes, whole run (mK)
+        res.metrics["tm_est_rmse_mk"] = 1e3 * float(np.sqrt(np.mean((est[:, 0] - res.tm_true) ** 2)))
+        res.metrics["th_est_rmse_mk"] = 1e3 * float(np.sqrt(np.mean((est[:, 1] - res.th_true) ** 2)))
     res.metrics["scored_on"] = "true Tc (simulator)" if has_truth else "measured Tc"
     return res

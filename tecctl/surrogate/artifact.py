@@ -9,6 +9,13 @@ count, training configuration / seed / history summary, the budget (spec, rows, 
 monitor rows), the source log and the sha256 of the rows the fit learned from, the validation
 metrics, and the sha256 of the weights file.
 
+``meta.json`` also holds ``greybox``: the three-node model identified from the same sweep
+(:meth:`tecctl.estimate.greybox.GreyBoxResult.to_dict`: parameters, free-run validation RMSE,
+fraction used, identifiability report, parameter errors on sim), or null after
+``--no-greybox``. It is identified once per ``tecctl fit`` and the same entry is written into
+every model directory the fit writes, so each directory stays self-contained (copy one, keep its
+estimator model). :func:`load_greybox` reads it from either layout.
+
 Layout of ``tecctl fit --model both --out DIR``: ``DIR/pinn/`` and ``DIR/nn/``, each a model
 directory as above. :func:`find_models` resolves either layout to ``{variant: directory}``.
 """
@@ -92,8 +99,10 @@ def build_meta(result: Any, weights_sha: str) -> dict[str, Any]:
     }
 
 
-def save_model(result: Any, out: str | Path, force: bool = False) -> Path:
-    """Write one fitted model (a :class:`~tecctl.surrogate.train.FitResult`) to ``out``."""
+def save_model(result: Any, out: str | Path, force: bool = False,
+               greybox: dict[str, Any] | None = None) -> Path:
+    """Write one fitted model (a :class:`~tecctl.surrogate.train.FitResult`) to ``out``, with the
+    grey-box entry ``greybox`` (a ``GreyBoxResult.to_dict()``, or None)."""
     from safetensors.numpy import save_file
 
     from tecctl.surrogate.models import state_arrays
@@ -104,6 +113,7 @@ def save_model(result: Any, out: str | Path, force: bool = False) -> Path:
     save_file(arrays, str(p / WEIGHTS), metadata={"format": FORMAT, "variant": result.variant})
     sha = hashlib.sha256((p / WEIGHTS).read_bytes()).hexdigest()
     meta = build_meta(result, sha)
+    meta["greybox"] = greybox
     tmp = p / (META + ".tmp")
     tmp.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
     os.replace(tmp, p / META)
@@ -193,3 +203,29 @@ def find_models(path: str | Path) -> dict[str, Path]:
     if not found:
         raise ConfigError(f"{p}: no tecctl model here (neither {META} nor pinn/, physfeat/, nn/)")
     return found
+
+
+def load_greybox(model_dir: str | Path) -> Any:
+    """The identified three-node model (a :class:`~tecctl.estimate.greybox.GreyBoxResult`) stored
+    by ``tecctl fit`` in a model directory or a ``--model both`` directory (the PINN's entry
+    first); a directory without one is a one-line :class:`ConfigError`."""
+    from tecctl.estimate.greybox import GreyBoxResult
+
+    p = Path(model_dir)
+    found = find_models(p)
+    for variant in ("pinn", "nn", *sorted(found)):
+        if variant not in found:
+            continue
+        meta_path = found[variant] / META
+        try:
+            entry = json.loads(meta_path.read_text()).get("greybox")
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+            raise ConfigError(f"{meta_path}: unreadable ({exc})") from None
+        if entry is None:
+            continue
+        try:
+            return GreyBoxResult.from_dict(entry)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{meta_path}: malformed greybox entry ({exc})") from None
+    raise ConfigError(f"{p}: no identified three-node model (greybox) in this model directory; "
+                      "refit with `tecctl fit` without --no-greybox")
