@@ -56,7 +56,8 @@ def metrics_table(title: str, rows: dict[str, dict[str, Any]]) -> Table:
 
 def control(
     controller: Annotated[str, typer.Option("--controller", "-c",
-                                            help="pid, is-pid, nn+pid or pinn+pid.")] = "pinn+pid",
+                                            help="pid, is-pid, nn+pid, pinn+pid, ukf+ff+pid "
+                                                 "or ekf+ff+pid.")] = "pinn+pid",
     scenario: Annotated[str, typer.Option("--scenario", "-s",
                                           help="step, tracking, disturbance, … or a TOML path.")
                         ] = "step",
@@ -65,6 +66,15 @@ def control(
              "pinn/ and nn/ from `fit --model both`).")] = None,
     compare: Annotated[str | None, typer.Option(
         help="Comma-separated controllers run on the same plant, side by side.")] = None,
+    estimator: Annotated[str | None, typer.Option(
+        help="ukf or ekf: run the other controllers (pid, pinn+pid, …) on the estimator's "
+             "filtered Tc (rows 'NAME+ukf'); ukf+ff+pid / ekf+ff+pid carry their own. Needs "
+             "--model with a grey-box model.")] = None,
+    meas_noise_mk: Annotated[float, typer.Option(
+        help="Estimator measurement noise (mK, 1 sigma); default the sim sensor's 2 mK.")] = 2.0,
+    q_dist: Annotated[float, typer.Option(
+        help="Estimator process noise of the heat-load disturbance random walk (W/sqrt(s)).")
+                      ] = 3e-3,
     driver: DriverOpt = "sim",
     module: ModuleOpt = None,
     preset: PresetOpt = "paper",
@@ -93,6 +103,7 @@ def control(
     stability (peak-to-peak), overshoot, peak disturbance deviation and recovery time.
     """
     from tecctl.control.controllers import make_controller
+    from tecctl.control.estimated import ESTIMATED_CONTROLLERS, with_estimator
     from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
     from tecctl.control.scenarios import load_scenario
     from tecctl.log.writer import LogWriter
@@ -104,11 +115,16 @@ def control(
         scen = load_scenario(scenario)
         limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
         cls = get_driver_class(driver)
-        needs = {n.split("+")[0] for n in names if "+" in n}
+        needs = {n.split("+")[0] for n in names if n in ("nn+pid", "pinn+pid")}
         models = load_models(model, needs) if needs else {}
+        if estimator is not None or any(n in ESTIMATED_CONTROLLERS for n in names):
+            models.update(load_estimator_model(model, estimator, meas_noise_mk, q_dist))
         results: dict[str, Any] = {}
         for name in names:
             ctrl = make_controller(name, models)
+            if estimator is not None:
+                ctrl = with_estimator(ctrl, estimator, models)
+            label = ctrl.name  # with --estimator: NAME+ukf
             opts = driver_options(cls, {
                 "preset": preset if cls.simulated else None,
                 "module": module if cls.simulated else None,
@@ -120,15 +136,15 @@ def control(
             drv = cls(limits=limits, **opts)
             writer = None
             if log is not None:
-                path = log / name.replace("+", "_") if len(names) > 1 else log
+                path = log / label.replace("+", "_") if len(names) > 1 else log
                 writer = LogWriter(path, {
-                    "kind": "control", "module": module, "driver": driver, "controller": name,
+                    "kind": "control", "module": module, "driver": driver, "controller": label,
                     "preset": preset if cls.simulated else None, "scenario": scen.to_dict(),
                     "sample_period_s": 0.01, "limits": limits.__dict__,
                 }, with_truth=cls.simulated, force=force, extra_columns=CONTROL_COLUMNS)
             complete, reason = False, "interrupted"
             try:
-                with drv, Progress(TextColumn(f"[bold]{name}[/] {{task.description}}"), BarColumn(),
+                with drv, Progress(TextColumn(f"[bold]{label}[/] {{task.description}}"), BarColumn(),
                                    TimeElapsedColumn(), console=err_console,
                                    transient=True) as bar:
                     task = bar.add_task("", total=scen.duration)
@@ -154,7 +170,7 @@ def control(
             finally:
                 if writer is not None:
                     writer.close(complete, reason)
-            results[name] = res
+            results[label] = res
         rows = {n: {**r.metrics, **r.timing()} for n, r in results.items()}
         if plot is not None:
             from tecctl.control.plots import plot_runs
@@ -162,14 +178,20 @@ def control(
             plot_runs(results, f"{scen.name} on {driver} {module or preset}", plot)
         if json_out:
             print_json({"scenario": scen.name, "driver": driver, "module": module,
-                        "controllers": rows})
+                        "controllers": rows, **({"estimator": models["estimator_options"]}
+                                               if "estimator_options" in models else {})})
         else:
             out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
             worst = max(results.values(), key=lambda r: r.timing()["jitter_p99_ms"]).timing()
-            out_console.print(f"[dim]scored on {rows[names[0]]['scored_on']}; cycle-start jitter "
+            out_console.print(f"[dim]scored on {next(iter(rows.values()))['scored_on']}; cycle-start jitter "
                               f"p50 {worst['jitter_p50_ms']:.3f} ms, p99 "
                               f"{worst['jitter_p99_ms']:.3f} ms; overruns "
                               f"{sum(int(r.overruns) for r in results.values())}[/]")
+            est = [f"{n} Tm {r['tm_est_rmse_mk']:.2f} / Th {r['th_est_rmse_mk']:.2f}"
+                   for n, r in rows.items() if "tm_est_rmse_mk" in r]
+            if est:
+                out_console.print(f"[dim]hidden-node estimation RMSE vs the true nodes (mK): "
+                                  f"{'; '.join(est)}[/]")
 
 
 def load_models(model: Path | None, needs: set[str]) -> dict[str, Any]:
@@ -192,3 +214,23 @@ def load_models(model: Path | None, needs: set[str]) -> dict[str, Any]:
             raise ConfigError(f"no {key.upper()} model found in {model} (looked in {model}/{key} "
                               f"and {model}); fit one with `tecctl fit … --model both`")
     return out
+
+
+def load_estimator_model(model: Path | None, estimator: str | None, meas_noise_mk: float,
+                         q_dist: float) -> dict[str, Any]:
+    """The grey-box model and the estimator's noise settings, as ``make_controller`` takes them."""
+    from tecctl.control.estimated import ESTIMATORS
+
+    if estimator is not None and estimator not in ESTIMATORS:
+        raise ConfigError(f"--estimator {estimator!r}: choose one of {', '.join(ESTIMATORS)}")
+    if model is None:
+        raise ConfigError("an estimator needs --model DIR (a `tecctl fit` output with its "
+                          "identified three-node model)")
+    if not meas_noise_mk > 0:
+        raise ConfigError("--meas-noise-mk must be > 0")
+    if not q_dist >= 0:
+        raise ConfigError("--q-dist must be >= 0")
+    from tecctl.surrogate.artifact import load_greybox
+
+    return {"greybox": load_greybox(model),
+            "estimator_options": {"meas_std_k": 1e-3 * meas_noise_mk, "q_dist_w": q_dist}}
