@@ -21,7 +21,8 @@ without improvement, batch 256 (reshuffled each epoch, last batch partial), at m
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -148,6 +149,23 @@ def predict(model: Surrogate, norm: Normaliser, x_raw: np.ndarray, t: np.ndarray
     return pred.numpy().astype(float), g.numpy().astype(float)
 
 
+@contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush subnormal floats to zero while training, and only then.
+
+    Late in training Adam's moments and the saturating tanh gradients go subnormal, which makes
+    x86 CPUs several times slower per epoch. Flushing only rounds values below ~1e-38 (a fit stays
+    seeded and reproducible). The switch is process-wide (it sets the CPU's FTZ/DAZ flags), so it
+    is turned off again afterwards: other numeric code in the process (numpy, hypothesis) must
+    see IEEE subnormals.
+    """
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def fit_surrogate(ds: Dataset, variant: str = "pinn", budget: str | int = "100%", seed: int = 0,
                   lags: bool = True, config: TrainConfig | None = None,
                   progress: Progress | None = None, threads: int | None = 1) -> FitResult:
@@ -155,10 +173,6 @@ def fit_surrogate(ds: Dataset, variant: str = "pinn", budget: str | int = "100%"
     cfg = config or TrainConfig()
     if threads:
         torch.set_num_threads(int(threads))
-    # Late in training Adam's moments and the saturating tanh gradients go subnormal, which makes
-    # x86 CPUs several times slower per epoch. Flushing them to zero only rounds values below
-    # ~1e-38 (a fit stays seeded and reproducible, but differs in the last bits from one without).
-    torch.set_flush_denormal(True)
     names = feature_names(variant, lags)
     pool, val = train_val_split(ds.n)
     n_budget = parse_budget(budget, len(pool))
@@ -182,8 +196,9 @@ def fit_surrogate(ds: Dataset, variant: str = "pinn", budget: str | int = "100%"
     gen = torch.Generator().manual_seed(int(seed))
     model = Surrogate(len(names), physics, generator=gen)
     lam = cfg.lam(variant)
-    hist = train_net(model, xz[fit_idx], corr_target[fit_idx], xz[mon_idx], corr_target[mon_idx],
-                     lam, cfg, gen, progress)
+    with flush_denormals():
+        hist = train_net(model, xz[fit_idx], corr_target[fit_idx], xz[mon_idx],
+                         corr_target[mon_idx], lam, cfg, gen, progress)
     fit_s = time.perf_counter() - t0
 
     pred, g = predict(model, norm, x_all[val], T[val], u[val])
