@@ -1,0 +1,386 @@
+"""``autotuned-pid``: the PID a commercial TEC controller gives itself, as an honest baseline.
+
+Two identification tests, each run through the :class:`~tecctl_drivers.base.Driver` API only
+(``read``/``set_current`` on the driver's own clock and period), so the same code tunes the
+simulator and a board:
+
+``relay`` (default; Åström–Hägglund, as Thorlabs' TED4015 critical-gain search)
+    Hold the setpoint at a bias current u0, then switch u = u0 + d1 while T_c is below
+    r − ε and u = u0 − d2 while above r + ε (a relay with hysteresis ε, asymmetric when
+    d1 ≠ d2). After the oscillation is regular, the describing function of a relay with
+    hysteresis gives one point of the frequency response at the oscillation frequency
+    ω_u = 2π/P_u::
+
+        |G(jω_u)| = π·a / (4·d),   ∠G(jω_u) = −π + asin(ε/a)
+
+    (a: half the peak-to-peak of T_c, d = (d1 + d2)/2). The asymmetry gives the static gain
+    K = mean(T_c − r) / mean(u − u0) over whole periods (Berner's asymmetric relay), and the
+    FOPDT ``K e^{−Ls}/(1 + Ts)`` through that point follows: T = √((K/|G|)² − 1)/ω_u,
+    L = (π − asin(ε/a) − atan(ω_u T))/ω_u.
+
+``step`` (Keithley 2510-AT, SRS LDC500)
+    From the held setpoint an open-loop current step of 10 % of the limit; K, T and L of the
+    FOPDT are fitted to the measured response by least squares.
+
+Rules (from the FOPDT K, T, L):
+
+``amigo`` (default; Åström & Hägglund, *Advanced PID control*, 2006, §7.6, PID)
+    Kp = (0.2 + 0.45 T/L)/K, Ti = L (0.4 L + 0.8 T)/(L + 0.1 T), Td = 0.5 L T/(0.3 L + T);
+    setpoint weight b = 0 for τ = L/(L+T) ≤ 0.5, else 1.
+``simc`` (Skogestad 2003, PI, tight τ_c = L)
+    Kp = T/(K (τ_c + L)), Ti = min(T, 4 (τ_c + L)); b = 1.
+
+Either way the controller is :class:`~tecctl.control.pid.PID` with back-calculation anti-windup
+(Tt = √(Ti·Td), or Ti for PI), a first-order derivative filter Tf = Td/N (N = 10, at least one
+period) on the measurement, and the rule's setpoint weight.
+
+The tuning is stored as JSON (:class:`TuneResult`): the gains and everything that produced them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tecctl.control.controllers import Controller
+from tecctl.control.pid import PID
+from tecctl.errors import ConfigError
+
+METHODS = ("relay", "step")
+RULES = ("amigo", "simc")
+DERIVATIVE_N = 10.0
+
+
+def driver_period(driver: Any, default: float = 0.01) -> float:
+    """The driver's sample period (s): its ``period`` / ``dt`` attribute, the simulator's plant
+    period, or ``default`` (a board polled at the 100 Hz control rate)."""
+    for attr in ("period", "dt"):
+        v = getattr(driver, attr, None)
+        if isinstance(v, (int, float)) and v > 0:
+            return float(v)
+    plant = getattr(driver, "plant", None)
+    v = getattr(plant, "dt", None)
+    if isinstance(v, (int, float)) and v > 0:
+        return float(v)
+    return default
+
+
+@dataclass
+class Fopdt:
+    """First order plus dead time: K e^{−Ls} / (1 + T s); K in K/A, T and L in s."""
+
+    gain_k_per_a: float
+    tau_s: float
+    delay_s: float
+
+
+@dataclass
+class TuneResult:
+    method: str
+    rule: str
+    kp: float
+    ki: float
+    kd: float
+    setpoint_weight: float
+    derivative_tau_s: float
+    tracking_time_s: float
+    fopdt: Fopdt
+    test: dict[str, Any] = field(default_factory=dict)
+    limit_a: float = 1.5
+
+    def make_pid(self) -> PID:
+        """The feedback PID (unit setpoint weight: the rule's weight b is applied by
+        :class:`AutotunedPid` as the equivalent setpoint prefilter)."""
+        return PID(self.kp, self.ki, self.kd, limit_a=self.limit_a,
+                   derivative_tau_s=self.derivative_tau_s, tracking_time_s=self.tracking_time_s,
+                   setpoint_weight=1.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TuneResult:
+        d = dict(d)
+        d["fopdt"] = Fopdt(**d["fopdt"])
+        return cls(**d)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps({"kind": "tecctl-autotune", **self.to_dict()}, indent=2)
+                              + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TuneResult:
+        try:
+            d = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read the gains file ({exc})") from None
+        d.pop("kind", None)
+        try:
+            return cls.from_dict(d)
+        except (KeyError, TypeError) as exc:
+            raise ConfigError(f"{path}: not a `tecctl tune` gains file ({exc})") from None
+
+
+# -- rules -----------------------------------------------------------------------------------
+def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01
+                ) -> tuple[float, float, float, float, float]:
+    """(Kp, Ki, Kd, b, Tf) from a FOPDT by ``rule`` (see the module docstring)."""
+    k, t, lag = model.gain_k_per_a, model.tau_s, max(model.delay_s, dt)
+    if not (k > 0 and t > 0):
+        raise ConfigError(f"identified model is not usable for tuning (K={k:g}, T={t:g})")
+    if rule == "amigo":
+        kp = (0.2 + 0.45 * t / lag) / k
+        ti = lag * (0.4 * lag + 0.8 * t) / (lag + 0.1 * t)
+        td = 0.5 * lag * t / (0.3 * lag + t)
+        b = 0.0 if lag / (lag + t) <= 0.5 else 1.0
+    elif rule == "simc":
+        tc = lag
+        kp = t / (k * (tc + lag))
+        ti = min(t, 4.0 * (tc + lag))
+        td = 0.0
+        b = 1.0
+    else:
+        raise ConfigError(f"unknown tuning rule {rule!r}; choose one of {', '.join(RULES)}")
+    tf = max(td / DERIVATIVE_N, dt)
+    return kp, kp / ti, kp * td, b, tf
+
+
+def fopdt_from_relay(gain: float, amplitude_k: float, relay_a: float, hysteresis_k: float,
+                     period_s: float) -> Fopdt:
+    """The FOPDT through the relay's frequency-response point with static gain ``gain``."""
+    w = 2.0 * math.pi / period_s
+    mag = math.pi * amplitude_k / (4.0 * relay_a)
+    lag_hyst = math.asin(min(1.0, hysteresis_k / amplitude_k))
+    ratio = gain / mag
+    if not ratio > 1.0:
+        raise ConfigError(f"relay test: static gain {gain:g} K/A is not above the gain at the "
+                          f"oscillation ({mag:g} K/A); use --method step")
+    t = math.sqrt(ratio * ratio - 1.0) / w
+    lag = (math.pi - lag_hyst - math.atan(w * t)) / w
+    return Fopdt(gain, t, max(lag, 0.0))
+
+
+# -- tests on a driver -----------------------------------------------------------------------
+def _hold(driver: Any, setpoint: float, dt: float, preroll_s: float) -> float:
+    """Bring the module to ``setpoint`` and return the bias current that holds it: the
+    simulator's settle, or, on a board, a gentle PI for ``preroll_s`` seconds (mean current over
+    its last quarter)."""
+    settle = getattr(driver, "settle_at", None)
+    if settle is not None:
+        u0 = float(settle(setpoint))
+        driver.enable_output()
+        driver.set_current(u0)
+        return u0
+    driver.enable_output()
+    first = driver.read()
+    pi = PID(0.3, 0.05, 0.0, limit_a=driver.limits.current_a, integrator=first.current)
+    clock = driver.clock
+    t0 = clock.now()
+    n = max(1, round(preroll_s / dt))
+    us = []
+    for k in range(n):
+        clock.sleep_until(t0 + k * dt)
+        s = driver.read()
+        u = float(pi.update(setpoint, s.tc, dt))
+        driver.set_current(u)
+        if k >= 3 * n // 4:
+            us.append(u)
+    return float(np.mean(us))
+
+
+def _relay_phase(driver: Any, setpoint: float, u0: float, d1: float, d2: float,
+                 hysteresis_k: float, periods: int, min_time_s: float, max_time_s: float,
+                 dt: float) -> dict[str, Any]:
+    """One relay run at ``setpoint``; the statistics of its second half (whole periods)."""
+    clock = driver.clock
+    t0 = clock.now()
+    n = round(max_time_s / dt)
+    y_arr, u_arr = np.empty(n), np.empty(n)
+    high = True  # start heating: the first half-period drives T_c above r + ε
+    switches: list[int] = []  # indices of switches to "high" (start of a period)
+    k_end = n
+    for k in range(n):
+        clock.sleep_until(t0 + k * dt)
+        s = driver.read()
+        e = s.tc - setpoint
+        if high and e > hysteresis_k:
+            high = False
+        elif not high and e < -hysteresis_k:
+            high = True
+            switches.append(k)
+        u = u0 + d1 if high else u0 - d2
+        driver.set_current(u)
+        y_arr[k], u_arr[k] = s.tc, u
+        if len(switches) >= periods + 2 and k * dt >= min_time_s:
+            k_end = k
+            break
+    if len(switches) < 3:
+        raise ConfigError(f"relay test: no sustained oscillation within {max_time_s:g} s "
+                          f"(relay +{d1:g}/-{d2:g} A, hysteresis {1e3 * hysteresis_k:g} mK)")
+    # whole periods of the second half: the slow hidden nodes have reached the periodic
+    # steady state there
+    half = [i for i in switches if i >= switches[-1] // 2]
+    sw = half if len(half) >= 3 else switches[1:]
+    amps = [0.5 * float(np.ptp(y_arr[i:j])) for i, j in itertools.pairwise(sw)]
+    return {"period_s": float(np.mean(np.diff(np.array(sw)))) * dt,
+            "amplitude_k": float(np.mean(amps)),
+            "mean_y": float(np.mean(y_arr[sw[0]:sw[-1]])),
+            "mean_u": float(np.mean(u_arr[sw[0]:sw[-1]])),
+            "duration_s": float(k_end * dt)}
+
+
+def relay_test(driver: Any, setpoint: float = 25.0, relay_a: float = 0.3,
+               hysteresis_k: float = 0.01, periods: int = 4, min_time_s: float = 30.0,
+               max_time_s: float = 120.0, gain_step_k: float = 0.5, preroll_s: float = 60.0,
+               dt: float | None = None) -> dict[str, Any]:
+    """Run the relay test on an open driver; returns its measurements and the FOPDT fitted from
+    them (``"fopdt"``).
+
+    Two symmetric relay runs of at least ``min_time_s`` each, at the setpoint and at
+    setpoint + ``gain_step_k``: the first gives the oscillation (P_u, a), and the shift of the
+    mean current between them the static gain K = Δ mean(T_c)/Δ mean(u). (Berner's asymmetric
+    relay reads K off one run, mean(y)/mean(u); on a TEC, whose static gain is ~100× its gain at
+    the relay frequency, both means are ~0 and that ratio is noise.)"""
+    dt = driver_period(driver) if dt is None else dt
+    u0 = _hold(driver, setpoint, dt, preroll_s)
+    lim = driver.limits.current_a
+    d = min(relay_a, lim - abs(u0))
+    one = _relay_phase(driver, setpoint, u0, d, d, hysteresis_k, periods, min_time_s,
+                       max_time_s, dt)
+    two = _relay_phase(driver, setpoint + gain_step_k, u0, d, d, hysteresis_k, periods,
+                       min_time_s, max_time_s, dt)
+    driver.set_current(u0)
+    du = two["mean_u"] - one["mean_u"]
+    gain = (two["mean_y"] - one["mean_y"]) / du if abs(du) > 1e-9 else math.nan
+    a, pu = one["amplitude_k"], one["period_s"]
+    model = fopdt_from_relay(gain, a, d, hysteresis_k, pu)
+    return {"bias_a": u0, "relay_a": d, "hysteresis_k": hysteresis_k,
+            "period_s": pu, "amplitude_k": a, "static_gain_k_per_a": gain,
+            "ultimate_gain_a_per_k": 4.0 * d / (math.pi * math.sqrt(max(a * a - hysteresis_k ** 2,
+                                                                      1e-12))),
+            "mean_current_a": [one["mean_u"], two["mean_u"]],
+            "duration_s": one["duration_s"] + two["duration_s"], "setpoint_c": setpoint,
+            "fopdt": model}
+
+
+def fit_fopdt(t: np.ndarray, y: np.ndarray, du: float) -> Fopdt:
+    """Least-squares FOPDT to a step response ``y`` (deviation from the start, K) of a current
+    step ``du`` (A) at t = 0."""
+    from scipy.optimize import least_squares
+
+    def model(p: np.ndarray) -> np.ndarray:
+        k, tau, lag = p
+        tt = np.maximum(t - lag, 0.0)
+        return k * du * (1.0 - np.exp(-tt / tau))
+
+    k0 = float(y[-1] / du) if du != 0 else 1.0
+    tau0 = max(float(t[np.argmax(np.abs(y) >= 0.63 * abs(y[-1]))]), 0.05)
+    sol = least_squares(lambda p: model(p) - y, [k0, tau0, 0.05],
+                        bounds=([1e-6, 1e-3, 0.0], [np.inf, 1e3, t[-1] / 2]), loss="soft_l1",
+                        f_scale=0.005)
+    k, tau, lag = (float(v) for v in sol.x)
+    return Fopdt(k, tau, lag)
+
+
+def step_test(driver: Any, setpoint: float = 25.0, step_fraction: float = 0.1,
+              duration_s: float = 30.0, preroll_s: float = 60.0, dt: float | None = None
+              ) -> dict[str, Any]:
+    """Open-loop current step of ``step_fraction`` of the limit from the held setpoint; returns
+    the raw record summary and the fitted FOPDT (``"fopdt"``)."""
+    dt = driver_period(driver) if dt is None else dt
+    u0 = _hold(driver, setpoint, dt, preroll_s)
+    lim = driver.limits.current_a
+    du = step_fraction * lim
+    if u0 + du > lim:
+        du = -du
+    clock = driver.clock
+    t0 = clock.now()
+    n = round(duration_s / dt)
+    y = np.empty(n)
+    y0 = []
+    for k in range(n):
+        clock.sleep_until(t0 + k * dt)
+        s = driver.read()
+        y[k] = s.tc
+        if k == 0:
+            y0.append(s.tc)
+            driver.set_current(u0 + du)
+    driver.set_current(u0)
+    t = np.arange(n) * dt
+    base = float(y0[0])
+    model = fit_fopdt(t[1:] - dt, y[1:] - base, du)
+    return {"bias_a": u0, "step_a": du, "duration_s": duration_s, "setpoint_c": setpoint,
+            "fopdt": model}
+
+
+def autotune(driver: Any, method: str = "relay", rule: str = "amigo", setpoint: float = 25.0,
+             **test_options: Any) -> TuneResult:
+    """Run the identification test on an *open* driver and derive the gains by ``rule``."""
+    dt = driver_period(driver)
+    if method == "relay":
+        test = relay_test(driver, setpoint, dt=dt, **test_options)
+    elif method == "step":
+        test = step_test(driver, setpoint, dt=dt, **test_options)
+    else:
+        raise ConfigError(f"unknown tuning method {method!r}; choose one of {', '.join(METHODS)}")
+    model: Fopdt = test.pop("fopdt")
+    kp, ki, kd, b, tf = tuning_rule(model, rule, dt)
+    ti = kp / ki
+    td = kd / kp
+    tt = math.sqrt(ti * td) if td > 0 else ti
+    test["period_dt_s"] = dt
+    return TuneResult(method, rule, kp, ki, kd, b, tf, tt, model, test,
+                      limit_a=float(driver.limits.current_a))
+
+
+def tune_on_sim(preset: str, module: str | None, method: str = "relay", rule: str = "amigo",
+                setpoint: float = 25.0, seed: int = 0) -> TuneResult:
+    """Convenience: autotune a simulated module (what ``tecctl control -c autotuned-pid``
+    does on ``sim`` without ``--gains``)."""
+    from tecctl_drivers.sim import SimDriver
+
+    with SimDriver(preset=preset, module=module, seed=seed) as drv:
+        res = autotune(drv, method, rule, setpoint)
+    res.test["module"] = module
+    res.test["preset"] = preset
+    return res
+
+
+class AutotunedPid(Controller):
+    """The PID with autotuned gains, back-calculation anti-windup, derivative filter and the
+    rule's setpoint weight b.
+
+    The weight is realised as its exact two-degree-of-freedom equivalent, a setpoint prefilter
+    F(s) = (b·Ti·s + 1)/(Ti·s + 1) in front of a unit-weight PID (for the P and I paths
+    Kp(b r − y) + Ki∫(r − y) ≡ Kp(r_w − y) + Ki∫(r_w − y) with r_w = F r). Written as
+    Kp(b r − y) in absolute units, b < 1 would need an integrator of Kp(1 − b)·Δr (14 A for a 2 K
+    step at Kp 7 A/K) that the PID's ±limit integrator clamp does not allow.
+    """
+
+    name = "autotuned-pid"
+
+    def __init__(self, tuning: TuneResult) -> None:
+        super().__init__()
+        self.tuning = tuning
+        self.pid = tuning.make_pid()
+        self.b = float(tuning.setpoint_weight)
+        self.ti = tuning.kp / tuning.ki if tuning.ki > 0 else math.inf
+        self.r_f = 0.0
+
+    def reset(self, measurement: float, current: float) -> None:
+        self.r_f = measurement
+        self.pid.reset(current)
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        a = math.exp(-dt / self.ti) if math.isfinite(self.ti) else 1.0
+        self.r_f = a * self.r_f + (1.0 - a) * setpoint
+        r_w = self.b * setpoint + (1.0 - self.b) * self.r_f
+        u = float(self.pid.update(r_w, measurement, dt))
+        self.last = {"u_fb": u, "u_ff": 0.0, "alpha_ff": 0.0}
+        return u

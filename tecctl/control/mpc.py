@@ -1,0 +1,236 @@
+"""``mpc``: model-predictive control of the TEC current over the identified three-node model.
+
+Every cycle (10 ms):
+
+1. **State.** An extended Kalman filter (:mod:`tecctl.estimate.kalman`; ``estimator="ukf"``
+   for the UKF) over the same model filters the measured T_c with the board's actual current of
+   the last period, giving x̂ = (T_c, T_m, T_h) and the heat-load disturbance q̂_d. The
+   prediction adds q̂_d to the model's heat load: that is the offset-free tracking (a wrong
+   heat load, ambient or gain shows up as q̂_d and is cancelled at steady state).
+2. **Model.** The right-hand side is linearised about x̂: a state Jacobian J (at the last
+   applied current) and the input term g(u) = f(x̂, u) − f(x̂, 0), which at fixed temperatures is
+   *exactly* quadratic in u (Peltier ∝ u, Joule ∝ u²), so g(u) = g1·u + g2·u² from three
+   evaluations. Within block k, g is linearised about the previous solution's current ū_k
+   (a real-time iteration: the Joule term, 1.2 W at 1.5 A against 3.2 W of Peltier, is where a
+   single linearisation about the operating point goes wrong). J has real negative eigenvalues
+   (an RC network), so e^{Jh} and ∫e^{Js}ds come from one 3×3 eigendecomposition for all block
+   lengths.
+3. **Move blocking.** The horizon (default ≈ 3 s, about half the slowest time constant of the
+   paper preset and well beyond the fast ones) is cut into 15 blocks of 1, 1, 2, 2, 3, 4, 6, 8,
+   12, 16, 24, 32, 48, 64, 80 periods with the current constant in each: fine where the
+   transient is decided, coarse in the tail. T_c is predicted at each block end.
+4. **Cost.** Σ_k h_k·(T_c,k − r)² + ρ·Σ_k (u_k − u_{k−1})² + q_T·(T_c,ss(u_N) − r)², where the last
+   term asks the final block's current to *hold* the setpoint in the model's steady state (what
+   the slow hot node needs beyond the horizon).
+5. **Constraint and solver.** ±limit on every block is a hard box constraint. The condensed QP
+   has 15 variables and only box constraints, so it is solved by a projected Newton method
+   (Bertsekas 1982: Newton step on the free variables, Armijo search along the projection arc),
+   warm-started from the previous solution; it converges in 1–4 iterations. Why this and not a
+   library: a general QP stack (cvxpy, do-mpc/CasADi) costs milliseconds of set-up per call;
+   OSQP would fit, but a box-only 15-variable QP is a few 15×15 solves in numpy (tens of µs),
+   with no dependency and an exact answer (no ADMM tolerance).
+
+``mpc`` uses the grey-box model that ``tecctl fit`` identified (``models["greybox"]``);
+``mpc-oracle`` (simulator only, for the bounds study) uses the module's true parameters
+(``models["oracle"]``) and is labelled as such everywhere.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from tecctl.control.controllers import Controller
+from tecctl.errors import ConfigError
+from tecctl.plant.params import PlantParams
+from tecctl.plant.threenode import make_rhs
+
+DEFAULT_BLOCKS = (1, 1, 2, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 80)
+
+
+def solve_box_qp(h_mat: np.ndarray, g: np.ndarray, lo: float, hi: float, x0: np.ndarray,
+                 max_iter: int = 20, tol: float = 1e-9) -> tuple[np.ndarray, int]:
+    """min ½ xᵀHx + gᵀx s.t. lo ≤ x ≤ hi by projected Newton (H symmetric positive definite);
+    returns (x, iterations)."""
+    x = np.clip(x0, lo, hi)
+
+    def f(v: np.ndarray) -> float:
+        return float(0.5 * v @ h_mat @ v + g @ v)
+
+    fx = f(x)
+    iters = 0
+    for _ in range(max_iter):
+        iters += 1
+        grad = h_mat @ x + g
+        eps = 1e-9
+        active = ((x <= lo + eps) & (grad > 0)) | ((x >= hi - eps) & (grad < 0))
+        free = ~active
+        d = np.zeros_like(x)
+        if free.any():
+            hf = h_mat[np.ix_(free, free)]
+            d[free] = -np.linalg.solve(hf, grad[free])
+        step = 1.0
+        accepted = False
+        for _ in range(20):
+            xn = np.clip(x + step * d, lo, hi)
+            fn = f(xn)
+            if fn <= fx + 1e-4 * float(grad @ (xn - x)):
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            break
+        dx = float(np.max(np.abs(xn - x)))
+        x, fx = xn, fn
+        if dx < tol:
+            break
+    return x, iters
+
+
+class MpcController(Controller):
+    """Linearised, move-blocked MPC with a Kalman state estimate (see the module docstring).
+
+    :param params: the model (identified, or the true one for ``mpc-oracle``).
+    :param rho: weight of the current moves (A⁻²·K²·s); the trade between speed and the sensor
+        noise passed to the current.
+    :param terminal: weight of the steady-state term (K⁻²·K²).
+    """
+
+    def __init__(self, params: PlantParams, name: str = "mpc", dt: float = 0.01,
+                 limit_a: float = 1.5, blocks: tuple[int, ...] = DEFAULT_BLOCKS,
+                 rho: float = 2e-5, terminal: float = 3.0, estimator: str = "ekf",
+                 **noise: Any) -> None:
+        super().__init__()
+        from tecctl.control.estimated import StateEstimate
+
+        self.name = name
+        self.params = params
+        self.limit = float(limit_a)
+        self.blocks = np.asarray(blocks, dtype=int)
+        self.n = len(blocks)
+        self.h = self.blocks * dt
+        self.rho = rho
+        self.terminal = terminal
+        self.state = StateEstimate(estimator, params, **noise)
+        self._rhs = make_rhs(params)
+        self.q0, self.ta = float(params.q_laser), float(params.t_amb)
+        # difference operator of the moves: (D u)_k = u_k - u_{k-1}, u_{-1} the last command
+        d = np.eye(self.n) - np.eye(self.n, k=-1)
+        self._dtd = rho * (d.T @ d)
+        self._uniq, self._inv = np.unique(self.h, return_inverse=True)
+        self.u_plan = np.zeros(self.n)
+        self.u_prev = 0.0
+        self.qp_iters = 0
+
+    def reset(self, measurement: float, current: float) -> None:
+        self.state.reset(measurement, current)
+        self.u_plan[:] = current
+        self.u_prev = current
+
+    def _model(self, x: np.ndarray, u_lin: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(J, f0, g1, g2) at state x (tc, tm, th, qd): the state Jacobian at ``u_lin``, the drift
+        f(x, 0) and the input term g(u) = g1·u + g2·u² (3-vectors)."""
+        tc, tm, th, qd = (float(v) for v in x)
+        e = 1e-4
+        lim = self.limit
+        tcs = np.array([tc, tc + e, tc, tc, tc, tc, tc])
+        tms = np.array([tm, tm, tm + e, tm, tm, tm, tm])
+        ths = np.array([th, th, th, th + e, th, th, th])
+        us = np.array([u_lin, u_lin, u_lin, u_lin, -lim, 0.0, lim])
+        r = np.array(self._rhs(tcs, tms, ths, us, self.q0 + qd, self.ta))  # (3, 7)
+        jac = (r[:, 1:4] - r[:, :1]) / e
+        f0 = r[:, 5]
+        g1 = (r[:, 6] - r[:, 4]) / (2.0 * lim)
+        g2 = (r[:, 6] + r[:, 4] - 2.0 * f0) / (2.0 * lim * lim)
+        return jac, f0, g1, g2
+
+    def plan(self, setpoint: float) -> np.ndarray:
+        """Solve the QP from the present estimate; returns the planned block currents."""
+        x = self.state.est.x
+        jac, f0, g1, g2 = self._model(x, self.u_prev)
+        lam, vec = np.linalg.eig(jac)
+        lam, vec = lam.real, vec.real
+        vinv = np.linalg.inv(vec)
+        hh = self._uniq[:, None]
+        ex = np.exp(lam[None, :] * hh)
+        phi = (ex - 1.0) / lam[None, :]
+        a_u = np.einsum("ij,kj,jl->kil", vec, ex, vinv)  # (n_unique, 3, 3)
+        p_u = np.einsum("ij,kj,jl->kil", vec, phi, vinv)
+        ub = self.u_plan
+        gk = g1[None, :] + 2.0 * g2[None, :] * ub[:, None]  # g'(ū_k), (n, 3)
+        off = f0[None, :] + g1[None, :] * ub[:, None] + g2[None, :] * (ub * ub)[:, None] - gk * ub[:, None]
+        n = self.n
+        z = np.zeros(3)
+        sens = np.zeros((3, n))
+        y_free = np.empty(n)
+        gam = np.empty((n, n))
+        for k in range(n):
+            a, p = a_u[self._inv[k]], p_u[self._inv[k]]
+            z = a @ z + p @ off[k]
+            sens = a @ sens
+            sens[:, k] += p @ gk[k]
+            y_free[k] = z[0]
+            gam[k] = sens[0]
+        tc = float(x[0])
+        w = self.h
+        err = y_free + tc - setpoint
+        hmat = (gam.T * w) @ gam + self._dtd
+        grad = gam.T @ (w * err)
+        grad[0] -= self.rho * self.u_prev
+        # terminal: model steady state with the last block's current holds the setpoint
+        jinv = np.linalg.inv(jac)
+        s0 = -(jinv @ off[-1])[0]
+        s1 = -(jinv @ gk[-1])[0]
+        hmat[-1, -1] += self.terminal * s1 * s1
+        grad[-1] += self.terminal * s1 * (tc + s0 - setpoint)
+        u, self.qp_iters = solve_box_qp(hmat, grad, -self.limit, self.limit, self.u_plan)
+        return u
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        self.state.step(measurement, current, dt)
+        u = self.plan(setpoint)
+        # warm start of the next cycle: the plan, re-anchored at the next period
+        self.u_plan = u
+        u0 = float(u[0])
+        self.u_prev = u0
+        self.last = {"u_ff": 0.0, "u_fb": u0, "alpha_ff": 0.0, "qp_iters": float(self.qp_iters),
+                     **self.state.diagnostics()}
+        return u0
+
+
+def _plant(models: dict[str, Any], key: str) -> PlantParams | None:
+    v = models.get(key)
+    if v is None:
+        return None
+    return v if isinstance(v, PlantParams) else v.params
+
+
+def make_baseline_controller(name: str, models: dict[str, Any], dt: float = 0.01) -> Controller:
+    """``autotuned-pid`` (``models["autotune"]``: a TuneResult), ``mpc`` (``models["greybox"]``)
+    and ``mpc-oracle`` (``models["oracle"]``: the simulated module's true PlantParams)."""
+    if name == "autotuned-pid":
+        from tecctl.control.autotune import AutotunedPid, TuneResult
+
+        tuning = models.get("autotune")
+        if tuning is None:
+            raise ConfigError("autotuned-pid needs gains: --gains FILE from `tecctl tune` (on sim "
+                              "`tecctl control` tunes the module itself when none is given)")
+        if not isinstance(tuning, TuneResult):
+            tuning = TuneResult.from_dict(tuning)
+        return AutotunedPid(tuning)
+    opts = dict(models.get("mpc_options", {}))
+    opts.update(models.get("estimator_options", {}))
+    if name == "mpc":
+        p = _plant(models, "greybox")
+        if p is None:
+            raise ConfigError("controller 'mpc' needs the identified three-node model: --model DIR "
+                              "from a `tecctl fit` run without --no-greybox")
+        return MpcController(p, "mpc", dt=dt, **opts)
+    if name == "mpc-oracle":
+        p = _plant(models, "oracle")
+        if p is None:
+            raise ConfigError("'mpc-oracle' runs on the simulator's true module parameters only "
+                              "(--driver sim)")
+        return MpcController(p, "mpc-oracle", dt=dt, **opts)
+    raise ConfigError(f"unknown baseline controller {name!r}")
