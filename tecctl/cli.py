@@ -11,6 +11,7 @@ from tecctl.commands import emulate as _emulate
 from tecctl.commands import excite as _excite
 from tecctl.commands import fit as _fit
 from tecctl.commands import info as _info
+from tecctl.commands import tune as _tune
 
 app = typer.Typer(
     name="tecctl",
@@ -40,6 +41,7 @@ app.command()(_control.control)
 app.command()(_info.drivers)
 app.command()(_info.profiles)
 app.command()(_emulate.emulate)
+app.command()(_tune.tune)
 
 
 def main() -> None:

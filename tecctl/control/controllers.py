@@ -305,7 +305,8 @@ class HybridController(Controller):
         return u
 
 
-CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid", "ukf+ff+pid", "ekf+ff+pid")
+CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid", "ukf+ff+pid", "ekf+ff+pid", "autotuned-pid",
+               "mpc", "mpc-oracle")
 
 
 def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gains | None = None,
@@ -327,4 +328,8 @@ def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gain
         from tecctl.control.estimated import make_estimated_controller
 
         return make_estimated_controller(name, models, gains, dt=dt)
+    if name in ("autotuned-pid", "mpc", "mpc-oracle"):  # tecctl.control.mpc (baselines issue)
+        from tecctl.control.mpc import make_baseline_controller
+
+        return make_baseline_controller(name, models, dt=dt)
     raise ConfigError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
