@@ -40,7 +40,10 @@ def run_sweep(driver: Driver, profile: Profile, writer: LogWriter,
             clock.sleep_until(t0 + k * period)
             sample = driver.read()
             i_set = driver.set_current(float(amps))
-            writer.write(sample.t - t0, sample, i_set)
+            # the scheduled instant, as the control loop logs: on a board the read completes
+            # a jittered (or, after a retried reply, a timeout-late) moment after it, and the
+            # log's fixed-period check (and the fit's uniform decimation) need the schedule
+            writer.write(k * period, sample, i_set)
             total += 1
             if progress is not None and total % progress_every == 0:
                 progress(total, sample, i_set)

@@ -126,3 +126,171 @@ def test_host_killed_watchdog_turns_output_off(tmp_path: Path) -> None:
         assert emu["plant"].watchdog_trips == 1
     finally:
         emu["stop"]()
+
+
+# -- the same matrix against ``tecctl control`` --------------------------------------------------
+# A 1.5 s closed-loop run at 100 Hz (150 cycles) with --preroll 0; the fault fires ~0.3 s in.
+# MeCom: ~10 requests to open, 3 a cycle; ASCII: ~5 to open, 2 a cycle; CAN counts status frames
+# (100 Hz) from the host's first command.
+CONTROL_AT = {"mecom": "@100", "ascii": "@60", "can": "@30"}
+CONTROL_CYCLES = 150
+# what the board receives of a command: MeCom FLOAT32, ASCII '{amps:.4f}', CAN 1 mA
+QUANTUM = {"mecom": 1e-6, "ascii": 1e-4, "can": 1e-3}
+# ASCII and CAN: a representative of each outcome in the default run, the rest in the slow pass
+REPRESENTATIVE = {("ascii", f) for f in ("garble", "error103", "nan", "disconnect")} | {
+    ("can", f) for f in ("drop", "error3", "stuck", "disconnect")}
+# faults after which the link is dead: the host cannot disable, the board's watchdog does
+LINK_DEAD = {"drop+", "delay+", "disconnect", "stuck", "delay"}
+CONTROL_MATRIX = [
+    pytest.param(b, f, c, t, marks=() if b == "mecom" or (b, f) in REPRESENTATIVE
+                 else (pytest.mark.slow,), id=f"control-{b}-{f}")
+    for b, f, c, t in MATRIX]
+
+SCENARIO = """\
+name = "fault-step"
+description = "fault matrix: +0.3 K at 0.3 s, 1.5 s"
+duration = 1.5
+initial_tc = 25.7
+setpoints = [[0.0, 25.7], [0.3, 26.0]]
+"""
+
+
+def run_control(board: str, faults: list[str], tmp: Path) -> tuple[Any, dict[str, Any]]:
+    """``tecctl control -c pid`` in-process against an emulator running in a thread; records
+    every current command the board's output stage received."""
+    chan = next(_chan)
+    emu = make_emulator(board, tcp=0, faults=faults, fault_delay=0.5 if board == "can" else 0.15,
+                        watchdog=0.3, channel=chan if board == "can" else None)
+    plant = emu["plant"]
+    received: list[float] = []
+    orig = plant.set_command
+
+    def record(amps: float) -> None:
+        received.append(float(amps))
+        orig(amps)
+
+    plant.set_command = record
+    (tmp / "scenario.toml").write_text(SCENARIO)
+    try:
+        link = (["--interface", "virtual", "--channel", chan, "--timeout", "0.1"] if board == "can"
+                else ["--port", emu["where"], "--timeout", "0.1"])
+        result = CliRunner().invoke(app, [
+            "control", "-c", "pid", "--driver", board, *link, "-s", str(tmp / "scenario.toml"),
+            "--preroll", "0", "--log", str(tmp / "log"), "--force", "--json"])
+        off = wait_for(lambda: not plant.output_on, 1.5)
+    finally:
+        emu["stop"]()
+    return result, {"off": off, "plant": plant, "board": emu["board"], "received": received}
+
+
+def assert_log_holds_every_command(logged: list[float], received: list[float], q: float,
+                                   link_dead: bool) -> None:
+    """The log's commands are the board's, in order: none the board executed is missing, except
+    the failing cycle's (its command may have reached the board, its row never closed). Where the
+    link died, the host went on commanding (and logging) until it noticed: the board then holds
+    a prefix of the log.
+
+    ``received`` is every value the board's output stage was set to (repeats included); ``q`` is
+    the command's resolution on the wire, so consecutive logged commands closer than ``q`` may be
+    one value on the board.
+    """
+    board = [v for k, v in enumerate(received) if k == 0 or v != received[k - 1]]
+    assert logged
+    tol = 1.5 * q
+
+    def near(a: float, b: float) -> bool:
+        return abs(a - b) <= tol
+
+    # align the log on the board's sequence: reach = board indices logged[k - 1] can sit at
+    reach = {j for j, v in enumerate(board) if near(v, logged[0])}
+    k = 1 if reach else 0
+    while reach and k < len(logged):
+        v = logged[k]
+        nxt = {j for j in reach if near(board[j], v)}  # the same value on the wire
+        nxt |= {j + 1 for j in reach if j + 1 < len(board) and near(board[j + 1], v)}
+        if not nxt:
+            break
+        reach, k = nxt, k + 1
+    p = max(reach, default=0)
+    assert k, f"the board never received the log's first command {logged[0]}"
+    if link_dead:  # commanded after the link died, before the host noticed (<= 0.3 s)
+        assert len(logged) - k <= 30, f"only {k} of the log's {len(logged)} commands arrived"
+    else:
+        assert k == len(logged), f"only {k} of the log's {len(logged)} commands reached the board"
+    tail = [v for v in board[p + 1:] if abs(v) > q / 2]
+    assert len(tail) <= 1, f"the board executed {len(tail)} commands the log lacks: {tail}"
+
+
+@pytest.mark.parametrize(("board", "fault", "code", "text"), CONTROL_MATRIX)
+def test_fault_matrix_control(tmp_path: Path, board: str, fault: str, code: int, text: str
+                              ) -> None:
+    at = CONTROL_AT[board]
+    spec = fault.replace("+", at + "+") if fault.endswith("+") else fault + at
+    result, st = run_control(board, [spec], tmp_path)
+    out = result.output
+    assert result.exit_code == code, out
+    assert "Traceback" not in out
+    assert st["board"].faults.fired, "the fault never fired"
+    assert st["off"], "the board's output was left on"
+    if fault not in LINK_DEAD:
+        assert st["plant"].watchdog_trips == 0, "the host did not disable the output"
+    meta, rows = read_log(tmp_path / "log")
+    assert meta["kind"] == "control" and meta["n_samples"] == len(rows)
+    n = len(rows)
+    # contiguous: one row per cycle from the first, none lost
+    assert [round(float(r["t_s"]) * 100) for r in rows] == list(range(n))
+    if code == OK:
+        assert meta["complete"] and meta["end_reason"] == "completed"
+        assert n == CONTROL_CYCLES
+        summary = json.loads(result.stdout)
+        assert "jitter_p99_ms" in summary["controllers"]["pid"]
+        return
+    assert not meta["complete"]
+    assert 0 < n < CONTROL_CYCLES, "samples taken before the fault must be kept"
+    assert meta["end_reason"] not in ("completed", "in progress", "interrupted")
+    errors = [line for line in out.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, out
+    assert text.lower() in errors[0].lower(), errors[0]
+    assert text.lower() in meta["end_reason"].lower(), meta["end_reason"]
+    assert result.stdout == ""  # no --json summary for a failed run
+    assert_log_holds_every_command([float(r["i_set_a"]) for r in rows], st["received"],
+                                   QUANTUM[board], link_dead=fault in LINK_DEAD)
+
+
+def test_the_command_alignment_catches_a_lost_sample() -> None:
+    """The check above is not vacuous: a row missing from the log, or commands the board executed
+    after the log's end, fail it; wire quantisation and repeats do not."""
+    board = [0.0, 0.0, 0.101, 0.101, 0.203, 0.305, 0.407, 0.0]
+    logged = [0.1012, 0.1008, 0.2031, 0.3049, 0.4071]  # two cycles that are one value on CAN
+    assert_log_holds_every_command(logged, board, 1e-3, link_dead=False)
+    assert_log_holds_every_command(logged[:-1], board, 1e-3, link_dead=False)  # failing cycle
+    with pytest.raises(AssertionError, match="commands reached the board"):
+        assert_log_holds_every_command([0.1012, 0.3049, 0.4071], board, 1e-3, link_dead=False)
+    with pytest.raises(AssertionError, match="commands the log lacks"):
+        assert_log_holds_every_command(logged[:2], board, 1e-3, link_dead=False)
+    assert_log_holds_every_command([*logged, 0.5, 0.6], board[:-1], 1e-3, link_dead=True)
+
+
+def test_control_log_names_an_unexpected_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                               ) -> None:
+    """A bug mid-run (not a TecctlError) keeps its traceback, but the log keeps the samples and
+    says what ended the run (not 'interrupted')."""
+    from tecctl.control.controllers import PidController
+
+    orig = PidController.update
+    calls = {"n": 0}
+
+    def update(self: Any, *args: Any) -> float:
+        calls["n"] += 1
+        if calls["n"] == 40:
+            raise RuntimeError("controller bug")
+        return orig(self, *args)
+
+    monkeypatch.setattr(PidController, "update", update)
+    (tmp_path / "s.toml").write_text(SCENARIO)
+    r = CliRunner().invoke(app, ["control", "-c", "pid", "-s", str(tmp_path / "s.toml"),
+                                 "--log", str(tmp_path / "log")])
+    assert isinstance(r.exception, RuntimeError)
+    meta, rows = read_log(tmp_path / "log")
+    assert not meta["complete"] and len(rows) == 39
+    assert meta["end_reason"] == "unexpected RuntimeError: controller bug"

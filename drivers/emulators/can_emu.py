@@ -4,7 +4,9 @@ The bit layout is written out here by hand from the profile (``tec_can.dbc``) â€
 does not use cantools â€” so a mistake in the DBC or in the driver's use of it shows up as a test
 failure instead of cancelling out.
 
-Faults count *status frames sent*: ``drop``/``badcrc`` (a CAN controller discards a bad-CRC
+Faults count *status frames sent* since the host's first command (a board streams status
+from power-on, so counting from the emulator's start would spend ``@N`` and ``@Ts`` before any
+host is there): ``drop``/``badcrc`` (a CAN controller discards a bad-CRC
 frame, so the host sees it as lost) skip one frame; ``garble`` sends one truncated frame;
 ``delay`` withholds status for ``delay_s``; ``errorN`` latches ErrorCode N (output off until
 ClearFault); ``nan``/``range`` break the sensor; ``disconnect`` takes the node off the bus for
@@ -135,7 +137,7 @@ class CanBoard:
 
         if self.silent:
             return
-        fired = self.faults.on_request(now)
+        fired = self.faults.on_request(now) if self.commands else []
         names = {f.name for f in fired}
         for f in fired:
             self.board.apply_fault(f)

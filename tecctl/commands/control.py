@@ -167,6 +167,9 @@ def control(
             except KeyboardInterrupt:
                 reason = "interrupted (Ctrl-C)"
                 raise
+            except Exception as exc:  # a bug: keeps its traceback, but the log says what ended it
+                reason = f"unexpected {type(exc).__name__}: {exc}"
+                raise
             finally:
                 if writer is not None:
                     writer.close(complete, reason)
