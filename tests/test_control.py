@@ -218,3 +218,16 @@ def test_lag_history_period_means() -> None:
     assert t1 == 150.0 and t2 == 100.0
     assert u1 == pytest.approx(np.mean(np.arange(151, 201)))  # the last 50 periods
     assert u2 == pytest.approx(np.mean(np.arange(101, 151)))
+
+
+def test_single_pass_search_matches_a_deep_bisection_on_a_curved_model() -> None:
+    """The default one-pass 33-point search with quadratic refinement against a 14-level
+    bisection, on a model with curvature in u and a non-polynomial term."""
+
+    def f(u: np.ndarray) -> np.ndarray:
+        return 0.2 + 6.0 * u + 1.5 * u * u + 0.3 * np.sin(3.0 * u)
+
+    ref = SurrogateInverter(points=3, rounds=14)
+    fast = SurrogateInverter()
+    for target in np.linspace(-3.0, 8.0, 23):
+        assert fast.solve(float(target), f) == pytest.approx(ref.solve(float(target), f), abs=2e-3)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import math
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -64,8 +65,21 @@ def driver_options(cls: type[Any], given: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _strict(o: Any) -> Any:
+    """NaN and infinities become null: strict JSON has no literal for them (n/a metrics)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _strict(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_strict(v) for v in o]
+    return o
+
+
 def print_json(data: Any) -> None:
-    sys.stdout.write(json.dumps(data, indent=2, default=_json_default) + "\n")
+    text = json.dumps(_strict(json.loads(json.dumps(data, default=_json_default))), indent=2,
+                      allow_nan=False)
+    sys.stdout.write(text + "\n")
     sys.stdout.flush()
 
 

@@ -173,6 +173,9 @@ def control(
             finally:
                 if writer is not None:
                     writer.close(complete, reason)
+                    if not complete:
+                        err_console.print(f"[yellow]{writer.n_samples} samples kept in "
+                                          f"{writer.path} (marked incomplete)[/]")
             results[label] = res
         rows = {n: {**r.metrics, **r.timing()} for n, r in results.items()}
         if plot is not None:

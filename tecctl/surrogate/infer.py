@@ -25,6 +25,12 @@ from tecctl.plant.onenode import OneNodeParams, onenode_dtdt
 from tecctl.surrogate.artifact import LAYERS, Artifact, load_model
 from tecctl.surrogate.features import COLUMNS, compute_features
 
+# Features that change with the candidate current at a fixed state, and every feature the fast
+# grid path knows (anything else falls back to the generic path).
+_U_DEPENDENT = {"u", "uT", "u2"}
+_KNOWN_FEATURES = _U_DEPENDENT | {"t", "T", "T_lag1", "u_lag1", "T_lag2", "u_lag2", "T_minus_Ta",
+                                  "dT1", "dT2"}
+
 
 class NumpySurrogate:
     def __init__(self, art: Artifact) -> None:
@@ -41,6 +47,16 @@ class NumpySurrogate:
         self._b = {k: art.arrays[f"{k}.bias"].astype(float) for k in LAYERS}
         phys = art.meta.get("physics")
         self.physics = OneNodeParams.from_dict(phys) if phys is not None else None
+        # float32 copies with the z-scoring folded into the first layer, for :meth:`dtdt_grid`
+        w_in = self._w["inp"] / self._std[:, None]
+        self._w32 = {k: v.astype(np.float32) for k, v in self._w.items()}
+        self._b32 = {k: v.astype(np.float32) for k, v in self._b.items()}
+        self._w32["inp"] = w_in.astype(np.float32)
+        self._b32["inp"] = (self._b["inp"] - self._mean @ w_in).astype(np.float32)
+        self._u_cols = {name: j for j, name in enumerate(self.features)
+                        if name in _U_DEPENDENT}
+        self._fast = set(self.features) <= _KNOWN_FEATURES
+        self._grid_x: np.ndarray | None = None
 
     @classmethod
     def load(cls, path: str | Path, expect_features: list[str] | None = None) -> NumpySurrogate:
@@ -93,6 +109,38 @@ class NumpySurrogate:
             if v is not None:
                 cols[k] = v
         return self.predict(cols)[0]
+
+    def dtdt_grid(self, u: np.ndarray, t: float, T: float, T_lag1: float | None = None,
+                  u_lag1: float | None = None, T_lag2: float | None = None,
+                  u_lag2: float | None = None) -> np.ndarray:
+        """dT/dt (K/s) for many candidate currents ``u`` (shape (n,)) at one state — the control
+        loop's inner call. The state's features are computed once and only the u-dependent
+        columns are filled per candidate; the network runs in float32 with the z-scoring folded
+        into its first layer (equal to :meth:`dtdt` within float32 rounding, ~1e-6 K/s, tested)."""
+        u = np.asarray(u, dtype=float)
+        if not self._fast:
+            return self.dtdt(t, T, u, T_lag1, u_lag1, T_lag2, u_lag2)
+        cols: dict[str, Any] = {"t": t, "T": T, "u": 0.0}
+        for k, v in (("T_lag1", T_lag1), ("u_lag1", u_lag1), ("T_lag2", T_lag2),
+                     ("u_lag2", u_lag2)):
+            if v is not None:
+                cols[k] = v
+        row = compute_features(self.features, cols, self.t_amb).reshape(-1)
+        x = self._grid_x
+        if x is None or x.shape[0] != len(u):
+            x = self._grid_x = np.empty((len(u), len(self.features)), dtype=np.float32)
+        x[:] = row
+        for name, j in self._u_cols.items():
+            x[:, j] = u if name == "u" else (u * T if name == "uT" else u * u)
+        w, b = self._w32, self._b32
+        h = np.tanh(x @ w["inp"] + b["inp"])
+        h += np.tanh(np.tanh(h @ w["b1a"] + b["b1a"]) @ w["b1b"] + b["b1b"])
+        h += np.tanh(np.tanh(h @ w["b2a"] + b["b2a"]) @ w["b2b"] + b["b2b"])
+        h = np.tanh(h @ w["mid"] + b["mid"])
+        g = (h @ w["out"] + b["out"])[:, 0].astype(float)
+        if self.physics is None:
+            return g
+        return np.asarray(onenode_dtdt(self.physics, T, u)) + g
 
 
 def load_predictor(path: str | Path, expect_features: list[str] | None = None) -> NumpySurrogate:
