@@ -1,0 +1,296 @@
+"""Honest baselines (issue 8): autotuned PID, MPC and the physical bounds, on both presets.
+
+    python benchmarks/baselines.py --models-paper DIR --models-butterfly DIR --out reports/baselines
+    python benchmarks/baselines.py --report-only --out reports/baselines   # rebuild the markdown
+
+Each ``--models-*`` directory is a ``tecctl fit --model both`` output fitted on module SN0001 of
+that preset (paper: ``calibration`` profile; butterfly: ``calibration-small``), with its grey-box
+entry. Every run is cached in ``OUT/runs/*.json`` as it finishes, so an interrupted benchmark
+keeps what it measured and ``--report-only`` rebuilds the report from the cache.
+
+Rows per preset and scenario: ``pid`` (paper gains), ``autotuned-pid`` (relay test + AMIGO on
+SN0001), ``mpc`` (grey-box model of SN0001), ``mpc-oracle`` (true parameters, bounds study only),
+``pinn+pid``, ``ukf+ff+pid``; the time-optimal bound and the noise floor. Robustness: the same
+SN0001 gains/models run on SN0002 (±10 % spread), and the step with a 1 K ambient drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tecctl.control.autotune import TuneResult, tune_on_sim
+from tecctl.control.controllers import make_controller
+from tecctl.control.loop import run_closed_loop
+from tecctl.control.scenarios import Disturbance, Scenario, load_scenario
+from tecctl.plant.params import module_params
+from tecctl_drivers.sim import SimDriver
+
+PRESETS = ("paper", "butterfly")
+SCENARIOS = ("step", "tracking", "disturbance")
+CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-oracle", "pinn+pid", "ukf+ff+pid")
+ROBUST = ("autotuned-pid", "mpc")
+BEST = "mpc"
+FIT_ON, RUN_ON = "SN0001", "SN0002"
+
+
+def ambient_step() -> Scenario:
+    s = load_scenario("step")
+    return Scenario("step+ambient", "step 25 -> 27 °C with the ambient drifting +1 K over the run",
+                    s.duration, s.initial_tc, list(s.setpoints),
+                    [Disturbance("ambient", 0.0, s.duration, 1.0)])
+
+
+def clean(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
+
+
+def run_all(args: argparse.Namespace) -> None:
+    from tecctl.surrogate.artifact import load_greybox
+    from tecctl.surrogate.infer import load_predictor
+
+    runs = args.out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    for preset in args.presets.split(","):
+        mdir = Path(getattr(args, f"models_{preset}"))
+        tune_path = args.out / f"gains_{preset}_{FIT_ON}.json"
+        if tune_path.is_file():
+            tuning = TuneResult.load(tune_path)
+        else:
+            tuning = tune_on_sim(preset, FIT_ON)
+            tuning.save(tune_path)
+        models: dict[str, Any] = {"pinn": load_predictor(mdir / "pinn"),
+                                  "greybox": load_greybox(mdir), "autotune": tuning,
+                                  "oracle": module_params(preset, FIT_ON)}
+        jobs: list[tuple[str, str, Scenario]] = []
+        for sc in SCENARIOS:
+            jobs += [(c, FIT_ON, load_scenario(sc)) for c in CONTROLLERS]
+        for sc in ("step", "disturbance"):
+            jobs += [(c, RUN_ON, load_scenario(sc)) for c in ROBUST]
+        jobs += [(c, FIT_ON, ambient_step()) for c in ROBUST]
+        for name, module, scen in jobs:
+            key = f"{preset}__{scen.name}__{module}__{name.replace('+', '_')}"
+            path = runs / f"{key}.json"
+            if path.is_file():
+                continue
+            if module != FIT_ON:
+                models["oracle"] = module_params(preset, module)
+            else:
+                models["oracle"] = module_params(preset, FIT_ON)
+            ctrl = make_controller(name, models)
+            t0 = time.perf_counter()
+            with SimDriver(preset=preset, module=module, seed=0) as drv:
+                res = run_closed_loop(drv, ctrl, scen)
+            wall = time.perf_counter() - t0
+            path.write_text(json.dumps({"preset": preset, "scenario": scen.name, "module": module,
+                                        "controller": name, "wall_s": wall,
+                                        **clean({**res.metrics, **res.timing()})}, indent=1))
+            print(f"{key}: {res.metrics.get('settling_s', float('nan')):.2f} s, "
+                  f"rmse {res.metrics['rmse_mk']:.1f}, wall {wall:.1f}", flush=True)
+            if scen.name == "step" and module == FIT_ON:
+                np.savez(runs / f"{key}.npz", t=res.t, tc=res.tc_true, u=res.current,
+                         r=res.setpoint)
+        bpath = runs / f"{preset}__bounds.json"
+        if not bpath.is_file():
+            bpath.write_text(json.dumps(compute_bounds(preset), indent=1))
+
+
+def compute_bounds(preset: str) -> dict[str, Any]:
+    from tecctl.control.bounds import disturbance_bound, min_settling_time, noise_floor
+
+    p = module_params(preset, FIT_ON)
+    out: dict[str, Any] = {}
+    st = min_settling_time(p, 25.0, 27.0)
+    out["step"] = {k: st[k] for k in ("settling_s", "settling_nonlinear_s", "max_violation_mk")}
+    tr = load_scenario("tracking").setpoints
+    changes = [min_settling_time(p, a[1], b[1]) for a, b in itertools.pairwise(tr)]
+    out["tracking"] = {"settling_each_s": [c["settling_s"] for c in changes],
+                       "settling_mean_s": float(np.mean([c["settling_s"] for c in changes])),
+                       "settling_nonlinear_each_s": [c["settling_nonlinear_s"] for c in changes]}
+    out["disturbance"] = disturbance_bound(p, 25.0, 0.4, 1.0)
+    out["noise_floor"] = [noise_floor(f) for f in (0.5, 1.0, 2.0)]
+    return out
+
+
+# -- report -------------------------------------------------------------------------------------
+def f(v: Any, nd: int = 2) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    return f"{v:.{nd}f}"
+
+
+def load_runs(out: Path) -> dict[tuple[str, str, str, str], dict[str, Any]]:
+    res = {}
+    for p in sorted((out / "runs").glob("*.json")):
+        if p.name.endswith("bounds.json"):
+            continue
+        d = json.loads(p.read_text())
+        res[(d["preset"], d["scenario"], d["module"], d["controller"])] = d
+    return res
+
+
+def ratio(a: Any, b: Any) -> float:
+    if a is None or b is None or b == 0:
+        return math.nan
+    return float(a) / float(b)
+
+
+def write_report(out: Path) -> None:
+    runs = load_runs(out)
+    bounds = {p: json.loads((out / "runs" / f"{p}__bounds.json").read_text())
+              for p in PRESETS if (out / "runs" / f"{p}__bounds.json").is_file()}
+    L = ["# Honest baselines: autotuned PID, MPC and the physical bounds (issue 8)\n",
+         "Generated by `python benchmarks/baselines.py`. Plant: the simulator, 100 Hz, ±1.5 A, "
+         "2 mK sensor noise (seed 0); metrics on the true T_c, as in `control.md`. Models and "
+         f"gains are fitted/tuned on module {FIT_ON} (surrogates and grey-box: `tecctl fit "
+         "--budget 20% --model both`, paper on the `calibration` sweep, butterfly on "
+         "`calibration-small`; autotune: relay test + AMIGO, `tecctl tune`). `mpc-oracle` uses "
+         "the true module parameters and is for the bounds study only. tecctl's best controller "
+         f"by the evidence below: **`{BEST}`**.\n"]
+    for preset in PRESETS:
+        L.append(f"\n## Preset `{preset}`\n")
+        b = bounds.get(preset, {})
+        for sc in SCENARIOS:
+            L.append(f"\n### {sc}\n")
+            L.append("| controller | settling ±10 mK (s) | RMSE (mK) | stability p-p (mK) | "
+                     "SS err (mK) | overshoot (mK) | peak dev (mK) | recovery (s) | compute "
+                     "p50 / p99 (ms) |")
+            L.append("|---|---|---|---|---|---|---|---|---|")
+            sk = "settling_mean_s" if sc == "tracking" else "settling_s"
+            for c in CONTROLLERS:
+                r = runs.get((preset, sc, FIT_ON, c))
+                if r is None:
+                    L.append(f"| {c} | (not run) |||||||")
+                    continue
+                L.append(f"| {c} | {f(r.get(sk))} | {f(r['rmse_mk'], 1)} | "
+                         f"{f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
+                         f"{f(r.get('overshoot_mk'), 1)} | {f(r.get('peak_dev_mk'), 1)} | "
+                         f"{f(r.get('recovery_s'))} | {f(r['compute_p50_ms'], 3)} / "
+                         f"{f(r['compute_p99_ms'], 3)} |")
+            if sc in b:
+                bb = b[sc]
+                if sc == "disturbance":
+                    L.append(f"| **bound** (true model, reacts 1 period late) | — | — | — | — | — "
+                             f"| {f(bb.get('peak_dev_mk'), 1)} | {f(bb.get('recovery_s'))} | — |")
+                else:
+                    L.append(f"| **time-optimal bound** | {f(bb.get(sk))} | — | — | — | — | — | — "
+                             "| — |")
+        if "noise_floor" in b:
+            nf = {round(x["bandwidth_hz"], 1): x for x in b["noise_floor"]}
+            L.append("\nNoise floor (2 mK white sensor noise through an ideal first-order loop): "
+                     + "; ".join(f"{k:g} Hz: p-p {v['stability_pp_mk']:.2f} mK, mean |e| "
+                                 f"{v['mean_abs_mk']:.2f} mK, RMS {v['rms_mk']:.2f} mK"
+                                 for k, v in nf.items()) + ".")
+        if "step" in b:
+            L.append(f"\nStep bound: LP solution {f(b['step']['settling_s'])} s; its re-simulation "
+                     f"on the nonlinear plant settles at {f(b['step']['settling_nonlinear_s'])} s "
+                     f"(largest violation after the LP's time {f(b['step']['max_violation_mk'])} "
+                     "mK).")
+        L.append("\n### Robustness\n")
+        L.append(f"Gains/models of {FIT_ON} run on {RUN_ON} (±10 % spread), and the step with the "
+                 "ambient drifting +1 K over the run.\n")
+        L.append("| case | controller | settling (s) | RMSE (mK) | stability p-p (mK) | SS err (mK) "
+                 "| peak dev (mK) |")
+        L.append("|---|---|---|---|---|---|---|")
+        for sc, mod in (("step", RUN_ON), ("disturbance", RUN_ON), ("step+ambient", FIT_ON)):
+            for c in ROBUST:
+                r = runs.get((preset, sc, mod, c))
+                if r is None:
+                    continue
+                L.append(f"| {sc} on {mod} | {c} | {f(r.get('settling_s'))} | {f(r['rmse_mk'], 1)} "
+                         f"| {f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
+                         f"{f(r.get('peak_dev_mk'), 1)} |")
+        L.append("\n### Goals for the best controller\n")
+        L.append(goals(preset, runs, b))
+    L.append("\nFigures: `baselines_step.png` (step on both presets: pid, autotuned-pid, mpc).\n")
+    (out / "baselines.md").write_text("\n".join(L) + "\n")
+
+
+def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> str:
+    rows = ["| goal | value | target | met |", "|---|---|---|---|"]
+
+    def g(sc: str, c: str, k: str, mod: str = FIT_ON) -> Any:
+        return (runs.get((preset, sc, mod, c)) or {}).get(k)
+
+    def add(name: str, val: float, target: float, ok: bool) -> None:
+        rows.append(f"| {name} | {f(val)} | {f(target)} | {'yes' if ok else 'NO'} |")
+
+    for sc in ("step", "tracking"):
+        sk = "settling_mean_s" if sc == "tracking" else "settling_s"
+        best, at = g(sc, BEST, sk), g(sc, "autotuned-pid", sk)
+        bound = (b.get(sc) or {}).get(sk)
+        if best is not None and bound:
+            add(f"{sc}: settling / bound", ratio(best, bound), 1.5, ratio(best, bound) <= 1.5)
+        if best is not None and at:
+            add(f"{sc}: settling / autotuned", ratio(best, at), 0.5, ratio(best, at) <= 0.5)
+    r = ratio(g("tracking", BEST, "rmse_mk"), g("tracking", "autotuned-pid", "rmse_mk"))
+    add("tracking RMSE / autotuned", r, 0.5, r <= 0.5)
+    r = ratio(g("disturbance", BEST, "peak_dev_mk"), g("disturbance", "autotuned-pid", "peak_dev_mk"))
+    add("disturbance peak / autotuned", r, 0.3, r <= 0.3)
+    nf = {round(x["bandwidth_hz"], 1): x for x in b.get("noise_floor", [])}.get(1.0)
+    if nf:
+        for sc in SCENARIOS:
+            r = ratio(g(sc, BEST, "stability_mk"), nf["stability_pp_mk"])
+            add(f"{sc}: stability / noise floor (1 Hz)", r, 1.5, r <= 1.5)
+    c = max((g(sc, BEST, "compute_p50_ms") or 0.0) for sc in SCENARIOS)
+    add("compute p50 (ms), MPC", c, 2.0, c <= 2.0)
+    for sc, mod in (("step", RUN_ON), ("step+ambient", FIT_ON)):
+        best, at = g(sc, BEST, "settling_s", mod), g(sc, "autotuned-pid", "settling_s", mod)
+        r = ratio(best, at)
+        add(f"robust {sc} on {mod}: settling / autotuned", r, 0.5, r <= 0.5)
+    r = ratio(g("disturbance", BEST, "peak_dev_mk", RUN_ON),
+              g("disturbance", "autotuned-pid", "peak_dev_mk", RUN_ON))
+    add(f"robust disturbance on {RUN_ON}: peak / autotuned", r, 0.3, r <= 0.3)
+    return "\n".join(rows)
+
+
+def plot(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), squeeze=False)
+    for j, preset in enumerate(PRESETS):
+        for c in ("pid", "autotuned-pid", "mpc", "mpc-oracle"):
+            p = out / "runs" / f"{preset}__step__{FIT_ON}__{c.replace('+', '_')}.npz"
+            if not p.is_file():
+                continue
+            d = np.load(p)
+            m = (d["t"] > 4.5) & (d["t"] < 12)
+            axes[0][j].plot(d["t"][m], d["tc"][m], label=c)
+            axes[1][j].plot(d["t"][m], d["u"][m], label=c)
+        axes[0][j].axhspan(26.99, 27.01, color="0.85")
+        axes[0][j].set_title(f"{preset}: step 25 -> 27 °C (true Tc)")
+        axes[0][j].set_ylim(24.9, 27.3)
+        axes[1][j].set_ylabel("current (A)")
+        axes[1][j].set_xlabel("t (s)")
+        axes[0][j].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "baselines_step.png", dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("reports/baselines"))
+    ap.add_argument("--models-paper", default=None)
+    ap.add_argument("--models-butterfly", default=None)
+    ap.add_argument("--presets", default=",".join(PRESETS))
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    if not args.report_only:
+        run_all(args)
+    write_report(args.out)
+    plot(args.out)
+    print(f"report: {args.out / 'baselines.md'}")
+
+
+if __name__ == "__main__":
+    main()

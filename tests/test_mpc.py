@@ -1,0 +1,35 @@
+"""MPC: the box-QP solver and a short closed loop on the oracle model."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import minimize
+
+from tecctl.control.loop import run_closed_loop
+from tecctl.control.mpc import MpcController, solve_box_qp
+from tecctl.control.scenarios import Scenario
+from tecctl.plant.params import module_params
+from tecctl_drivers.sim import SimDriver
+
+
+def test_box_qp_matches_reference() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        a = rng.standard_normal((8, 8))
+        h = a @ a.T + 0.1 * np.eye(8)
+        g = 5 * rng.standard_normal(8)
+        x, _ = solve_box_qp(h, g, -1.5, 1.5, np.zeros(8))
+        ref = minimize(lambda v, h=h, g=g: 0.5 * v @ h @ v + g @ v, np.zeros(8),
+                       jac=lambda v, h=h, g=g: h @ v + g,
+                       bounds=[(-1.5, 1.5)] * 8, method="L-BFGS-B", options={"gtol": 1e-12})
+        assert np.all(np.abs(x) <= 1.5 + 1e-12)
+        assert 0.5 * x @ h @ x + g @ x <= ref.fun + 1e-7
+
+
+def test_mpc_oracle_step_respects_limit_and_settles() -> None:
+    p = module_params("butterfly", "SN0001")
+    scen = Scenario("s", "", 5.0, 25.0, [(0.0, 25.0), (0.5, 27.0)])
+    with SimDriver(preset="butterfly", module="SN0001") as drv:
+        out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
+    assert np.abs(out.current).max() <= 1.5
+    assert out.metrics["settling_s"] < 1.0
