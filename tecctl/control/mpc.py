@@ -128,7 +128,8 @@ class MpcController(Controller):
         self.u_plan[:] = current
         self.u_prev = current
 
-    def _model(self, x: np.ndarray, u_lin: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    def _model(self, x: np.ndarray, u_lin: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(J, f0, g1, g2) at state x (tc, tm, th, qd): the state Jacobian at ``u_lin``, the drift
         f(x, 0) and the input term g(u) = g1·u + g2·u² (3-vectors)."""
         tc, tm, th, qd = (float(v) for v in x)
