@@ -13,7 +13,7 @@ from rich.table import Table
 from tecctl.commands.common import JsonOpt, err_console, error_edge, out_console, print_json
 from tecctl.errors import ConfigError
 
-MODEL_CHOICES = ("pinn", "physfeat", "nn", "both")
+MODEL_CHOICES = ("arxk", "arx", "ridge", "pinn", "physfeat", "nn", "both")
 
 
 def fit(
@@ -23,8 +23,9 @@ def fit(
         "--budget", "-b", help="Training budget: a percentage of the training pool (3%) or a "
                                "sample count (293).")] = "100%",
     model: Annotated[str, typer.Option(
-        "--model", help="pinn, physfeat, nn, or both (pinn and nn into OUT/pinn and OUT/nn).")
-                     ] = "pinn",
+        "--model", help="arxk (default: ARX + kernel correction, see README 'Data efficiency "
+                        "beyond the paper'), arx, ridge, pinn, physfeat, nn, or both (pinn and nn "
+                        "into OUT/pinn and OUT/nn).")] = "arxk",
     seed: Annotated[int, typer.Option(help="Seed of the budget draw and the weights.")] = 0,
     max_epochs: Annotated[int, typer.Option(help="Epoch cap (the paper's 1000).")] = 1000,
     threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 2,
@@ -69,6 +70,7 @@ def fit(
             raise ConfigError(f"output {out} exists and is not empty (use --force to overwrite)")
 
         from tecctl.surrogate.artifact import save_model
+        from tecctl.surrogate.efficient import EFFICIENT_VARIANTS, fit_and_save
         from tecctl.surrogate.infer import NumpySurrogate
         from tecctl.surrogate.train import TrainConfig, fit_surrogate
 
@@ -80,6 +82,9 @@ def fit(
         results: dict[str, Any] = {}
         for v in variants:
             dest = out / v if model == "both" else out
+            if v in EFFICIENT_VARIANTS:  # closed-form fit, no epochs (tecctl.surrogate.efficient)
+                results[v] = fit_and_save(ds, v, budget, seed, not no_lags, dest, greybox, plots)
+                continue
             with Progress(TextColumn(f"[bold]fit {v}[/]"), BarColumn(),
                           TextColumn("epoch {task.completed}/{task.total}"),
                           TextColumn("{task.description}"), TimeElapsedColumn(),

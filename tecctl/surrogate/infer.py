@@ -143,6 +143,12 @@ class NumpySurrogate:
         return np.asarray(onenode_dtdt(self.physics, T, u)) + g
 
 
-def load_predictor(path: str | Path, expect_features: list[str] | None = None) -> NumpySurrogate:
-    """A saved model's numpy predictor (``.variant``, ``.lag_s``, ``.predict_raw``)."""
+def load_predictor(path: str | Path, expect_features: list[str] | None = None) -> Any:
+    """A saved model's numpy predictor (``.variant``, ``.lag_s``, ``.meta``, ``.u_mode``,
+    ``.dtdt``, ``.predict_raw``): a :class:`NumpySurrogate` for the paper's variants, an
+    :class:`~tecctl.surrogate.efficient.EfficientModel` for ``arxk`` / ``arx`` / ``ridge``."""
+    from tecctl.surrogate.efficient import is_efficient_dir, load_efficient
+
+    if is_efficient_dir(path):
+        return load_efficient(path)
     return NumpySurrogate.load(path, expect_features)
