@@ -15,13 +15,16 @@ from tecctl.commands.common import (
     BaudOpt,
     ChannelOpt,
     CurrentLimitOpt,
+    DbOpt,
     DriverOpt,
     InterfaceOpt,
     JsonOpt,
+    LotOpt,
     ModuleOpt,
     PortOpt,
     PresetOpt,
     RealtimeOpt,
+    StationOpt,
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
@@ -56,8 +59,10 @@ def metrics_table(title: str, rows: dict[str, dict[str, Any]]) -> Table:
 
 def control(
     controller: Annotated[str, typer.Option("--controller", "-c",
-                                            help="pid, is-pid, nn+pid, pinn+pid, ukf+ff+pid "
-                                                 "or ekf+ff+pid.")] = "pinn+pid",
+                                            help="mpc (default: tecctl's best, see "
+                                                 "benchmarks/reports/baselines.md), pid, is-pid, "
+                                                 "nn+pid, pinn+pid, ukf+ff+pid, ekf+ff+pid, "
+                                                 "autotuned-pid or mpc-oracle (sim).")] = "mpc",
     scenario: Annotated[str, typer.Option("--scenario", "-s",
                                           help="step, tracking, disturbance, … or a TOML path.")
                         ] = "step",
@@ -95,7 +100,13 @@ def control(
     log: Annotated[Path | None, typer.Option(help="Log directory (one per controller with --compare).")
                    ] = None,
     force: Annotated[bool, typer.Option(help="Overwrite existing log directories.")] = False,
+    db: DbOpt = None,
+    station: StationOpt = None,
+    lot: LotOpt = None,
     json_out: JsonOpt = False,
+    gains: Annotated[Path | None, typer.Option(
+        help="autotuned-pid: gains file from `tecctl tune` (on sim, without it the module is "
+             "tuned first).")] = None,
 ) -> None:
     """Run a controller in closed loop at 100 Hz against the simulator or a board, and measure it.
 
@@ -115,10 +126,16 @@ def control(
         scen = load_scenario(scenario)
         limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
         cls = get_driver_class(driver)
+        from tecctl.db import artifact_sha256, open_db, try_record
+
+        record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
         needs = {n.split("+")[0] for n in names if n in ("nn+pid", "pinn+pid")}
         models = load_models(model, needs) if needs else {}
         if estimator is not None or any(n in ESTIMATED_CONTROLLERS for n in names):
             models.update(load_estimator_model(model, estimator, meas_noise_mk, q_dist))
+        if "mpc" in names and "greybox" not in models:
+            models.update(load_estimator_model(model, None, meas_noise_mk, q_dist))
+        models.update(load_baseline_models(names, gains, cls.simulated, preset, module, seed))
         results: dict[str, Any] = {}
         for name in names:
             ctrl = make_controller(name, models)
@@ -178,6 +195,12 @@ def control(
                                           f"{writer.path} (marked incomplete)[/]")
             results[label] = res
         rows = {n: {**r.metrics, **r.timing()} for n, r in results.items()}
+        _, why = try_record(record, "control", serial=module, station=station, lot=lot,
+                            model_path=model, model_sha256=artifact_sha256(model) if model else None,
+                            metrics=rows, details={"scenario": scen.name, "driver": driver,
+                                                   "controllers": list(rows), "log": str(log)})
+        if why is not None:
+            err_console.print(f"[yellow]warning: run not recorded in the calibration record: {why}[/]")
         if plot is not None:
             from tecctl.control.plots import plot_runs
 
@@ -240,3 +263,28 @@ def load_estimator_model(model: Path | None, estimator: str | None, meas_noise_m
 
     return {"greybox": load_greybox(model),
             "estimator_options": {"meas_std_k": 1e-3 * meas_noise_mk, "q_dist_w": q_dist}}
+
+
+def load_baseline_models(names: list[str], gains: Path | None, simulated: bool, preset: str,
+                         module: str | None, seed: int) -> dict[str, Any]:
+    """``autotuned-pid``'s tuning (``--gains``, or on sim a fresh relay tune of the same module)
+    and ``mpc-oracle``'s true module parameters (sim only)."""
+    out: dict[str, Any] = {}
+    if "autotuned-pid" in names:
+        from tecctl.control.autotune import TuneResult, tune_on_sim
+
+        if gains is not None:
+            out["autotune"] = TuneResult.load(gains)
+        elif simulated:
+            err_console.print(f"[dim]autotuned-pid: no --gains; running the relay test on sim "
+                              f"{module or preset} first (AMIGO)[/]")
+            out["autotune"] = tune_on_sim(preset, module, seed=seed)
+        else:
+            raise ConfigError("autotuned-pid needs --gains FILE (run `tecctl tune` on the board)")
+    if "mpc-oracle" in names:
+        if not simulated:
+            raise ConfigError("mpc-oracle uses the simulator's true module parameters; sim only")
+        from tecctl.plant.params import module_params
+
+        out["oracle"] = module_params(preset, module)
+    return out
