@@ -95,7 +95,8 @@ def run_all(args: argparse.Namespace) -> None:
             print(f"{key}: {res.metrics.get('settling_s', float('nan')):.2f} s, "
                   f"rmse {res.metrics['rmse_mk']:.1f}, wall {wall:.1f}", flush=True)
             if scen.name == "step" and module == FIT_ON:
-                np.savez(runs / f"{key}.npz", t=res.t, tc=res.tc_true, u=res.current,
+                tc = res.tc_true if res.tc_true is not None else res.tc_meas
+                np.savez(runs / f"{key}.npz", t=res.t, tc=tc, u=res.current,
                          r=res.setpoint)
         bpath = runs / f"{preset}__bounds.json"
         if not bpath.is_file():
