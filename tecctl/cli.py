@@ -11,6 +11,8 @@ from tecctl.commands import emulate as _emulate
 from tecctl.commands import excite as _excite
 from tecctl.commands import fit as _fit
 from tecctl.commands import info as _info
+from tecctl.commands import modules as _modules
+from tecctl.commands import report as _report
 from tecctl.commands import tune as _tune
 
 app = typer.Typer(
@@ -42,6 +44,8 @@ app.command()(_info.drivers)
 app.command()(_info.profiles)
 app.command()(_emulate.emulate)
 app.command()(_tune.tune)
+app.add_typer(_modules.app)
+app.command()(_report.report)
 
 
 def main() -> None:

@@ -13,6 +13,7 @@ and a non-zero exit; everything else is a bug and keeps its traceback.
      |    |    +-- DeviceError          the board answered with an error code
      |    +-- DriverTimeout         no (valid) reply in time, after retries
      +-- LimitTrip              a safety limit (current clamp, Tc window) stopped the run
+ +-- DatabaseError          the calibration record (tecctl.db): unreadable, newer schema, locked
 """
 
 from __future__ import annotations
@@ -63,3 +64,7 @@ class DriverTimeout(DriverError):
 
 class LimitTrip(TecctlError):
     exit_code = 4
+
+
+class DatabaseError(TecctlError):
+    exit_code = 2

@@ -8,12 +8,16 @@ import os
 import pytest
 
 TERMINAL = {"COLUMNS": "120", "LINES": "40", "TERM": "dumb", "NO_COLOR": "1"}
+# No test writes a calibration record (./tecctl.db) or runs acceptance unless it asks to
+# (tests/test_db.py, tests/test_batch.py pass --db / --accept or set these themselves).
+RECORD_OFF = {"TECCTL_DB": "none", "TECCTL_ACCEPT": "none"}
 
 
 def pytest_configure(config: pytest.Config) -> None:
     # tecctl's rich consoles are created when tecctl.commands is first imported, i.e. while the
     # test modules are collected, before any fixture runs: pin their width for the session here.
     os.environ.update(TERMINAL)
+    os.environ.update(RECORD_OFF)
     os.environ.pop("FORCE_COLOR", None)
 
 
@@ -22,6 +26,6 @@ def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
     for key in list(os.environ):
         if key.startswith("TECCTL_"):
             monkeypatch.delenv(key, raising=False)
-    for key, value in TERMINAL.items():
+    for key, value in {**TERMINAL, **RECORD_OFF}.items():
         monkeypatch.setenv(key, value)
     monkeypatch.delenv("FORCE_COLOR", raising=False)

@@ -37,6 +37,11 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable 
 CurrentLimitOpt = Annotated[float, typer.Option(help="Current clamp (A).")]
 TcMinOpt = Annotated[float, typer.Option(help="Lower edge of the Tc safety window (°C).")]
 TcMaxOpt = Annotated[float, typer.Option(help="Upper edge of the Tc safety window (°C).")]
+DbOpt = Annotated[str | None, typer.Option(
+    "--db", help="Calibration record (SQLite); default ./tecctl.db.", envvar="TECCTL_DB")]
+StationOpt = Annotated[str | None, typer.Option(
+    help="Station name recorded with the run; default the host name.", envvar="TECCTL_STATION")]
+LotOpt = Annotated[str | None, typer.Option(help="Production lot recorded with the run.")]
 
 
 @contextmanager

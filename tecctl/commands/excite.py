@@ -13,13 +13,16 @@ from tecctl.commands.common import (
     BaudOpt,
     ChannelOpt,
     CurrentLimitOpt,
+    DbOpt,
     DriverOpt,
     InterfaceOpt,
     JsonOpt,
+    LotOpt,
     ModuleOpt,
     PortOpt,
     PresetOpt,
     RealtimeOpt,
+    StationOpt,
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
@@ -53,6 +56,9 @@ def excite(
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = 85.0,
     force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
+    db: DbOpt = None,
+    station: StationOpt = None,
+    lot: LotOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Drive an excitation profile through a driver and log every sample.
@@ -84,6 +90,9 @@ def excite(
             "channel": channel, "timeout": timeout,
         })
         drv = cls(limits=limits, **opts)
+        from tecctl.db import open_db, sweep_sha256, try_record
+
+        record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
         meta = {
             "kind": "sweep", "module": module, "driver": driver, "preset": preset if cls.simulated else None,
             "profile": prof.name, "profile_source": prof.source, "profile_seed": prof.seed,
@@ -122,6 +131,17 @@ def excite(
             raise
         finally:
             writer.close(complete, reason, extra={"clamped_commands": drv.clamped_commands})
+            _, why = try_record(record, "excite", serial=module, station=station, lot=lot,
+                                status="ok" if complete else "failed",
+                                error=None if complete else reason, log_path=out,
+                                log_sha256=sweep_sha256(out), metrics={"samples": writer.n_samples},
+                                details={"driver": driver, "profile": prof.name,
+                                         "profile_seed": prof.seed, "preset": meta["preset"]})
+            if record is not None:
+                record.close()
+            if why is not None:
+                err_console.print(f"[yellow]warning: sweep not recorded in the calibration "
+                                  f"record: {why}[/]")
             if not complete:
                 err_console.print(f"[yellow]{writer.n_samples} samples kept in {out} (marked incomplete)[/]")
         summary = {"path": str(out), "samples": res.samples, "runs": res.runs,

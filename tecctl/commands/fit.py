@@ -10,14 +10,25 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from tecctl.commands.common import JsonOpt, err_console, error_edge, out_console, print_json
+from tecctl.commands.common import (
+    DbOpt,
+    JsonOpt,
+    LotOpt,
+    StationOpt,
+    err_console,
+    error_edge,
+    out_console,
+    print_json,
+)
 from tecctl.errors import ConfigError
 
 MODEL_CHOICES = ("arxk", "arx", "ridge", "pinn", "physfeat", "nn", "both")
 
 
 def fit(
-    log: Annotated[Path, typer.Argument(help="Sweep log directory written by `tecctl excite`.")],
+    logs: Annotated[list[Path], typer.Argument(
+        help="Sweep log directories written by `tecctl excite`; several (runs/*) fit a batch, "
+             "each into OUT/<serial>.", metavar="LOG...")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Model directory to write.")],
     budget: Annotated[str, typer.Option(
         "--budget", "-b", help="Training budget: a percentage of the training pool (3%) or a "
@@ -41,6 +52,16 @@ def fit(
         "--no-greybox", help="Skip identifying the three-node grey-box model (for `tecctl control "
                              "--estimator`; it costs seconds).")] = False,
     json_out: JsonOpt = False,
+    workers: Annotated[int | None, typer.Option(
+        help="Batch: fit in N local worker processes (one torch thread each).")] = None,
+    cluster: Annotated[str | None, typer.Option(
+        help="Batch: fit on this Dask distributed scheduler (tcp://host:8786).")] = None,
+    accept: Annotated[str | None, typer.Option(
+        help="Acceptance spec (TOML path or built-in name; default the shipped 'default'; "
+             "'none' skips acceptance).", envvar="TECCTL_ACCEPT")] = None,
+    db: DbOpt = None,
+    station: StationOpt = None,
+    lot: LotOpt = None,
 ) -> None:
     """Fit the surrogate dT/dt = f_physics(T, u) + g(x) of one module on a data budget.
 
@@ -58,6 +79,15 @@ def fit(
             raise ConfigError("--max-epochs must be at least 1")
         if threads < 1:
             raise ConfigError("--threads must be at least 1")
+        if len(logs) > 1 or workers is not None or cluster is not None:  # tecctl.batch
+            from tecctl.commands.fitbatch import fit_batch
+
+            fit_batch(logs, out, budget=budget, model=model, seed=seed, max_epochs=max_epochs,
+                      plots=plots, lags=not no_lags, u_decimation=u_decimation,
+                      greybox=not no_greybox, force=force, json_out=json_out, workers=workers,
+                      cluster=cluster, accept=accept, db=db, station=station, lot=lot)
+            return
+        log = logs[0]
         from tecctl.log import load_log
         from tecctl.surrogate.artifact import prepare_out
         from tecctl.surrogate.features import build_dataset, parse_budget, train_val_split
@@ -66,6 +96,9 @@ def fit(
         ds = build_dataset(sweep, u_mode=u_decimation)
         pool_n = len(train_val_split(ds.n)[0])
         n_budget = parse_budget(budget, pool_n)  # fail fast, before touching --out
+        from tecctl.commands.fitbatch import SingleFitRecord, verdict_line
+
+        record = SingleFitRecord(log, accept, db, station, lot, force)  # refit / changed sweep
         if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
             raise ConfigError(f"output {out} exists and is not empty (use --force to overwrite)")
 
@@ -111,10 +144,12 @@ def fit(
                           "metrics": res.metrics, "plots": written}
         summary = {"log": str(log), "out": str(out), "module": ds.source.get("module"),
                    "seed": seed, "lags": not no_lags, "models": results, "greybox": gb_summary}
+        summary.update(record.finish(summary, out, sweep.meta, plots, budget))
         if json_out:
             print_json(summary)
             return
         _table(results, ds.y_true is not None)
+        out_console.print(verdict_line(summary))
         if gb_summary is not None and gb_summary.get("ok"):
             out_console.print(
                 f"grey-box three-node model: free-run validation RMSE "
