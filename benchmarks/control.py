@@ -40,6 +40,9 @@ PAPER_T4: dict[str, dict[str, tuple[float | None, ...]]] = {
 }
 PAPER_HEADLINES = {"settling": -60.0, "tracking_rmse": -69.0, "disturbance_peak": -74.0}
 PAPER_CONTROLLERS = ["pid", "is-pid", "nn+pid", "pinn+pid"]
+# tecctl's additions (hidden-node estimation issue): feedforward from the identified three-node
+# model at the Kalman-estimated state, PID on the filtered Tc
+ESTIMATED = ["ukf+ff+pid", "ekf+ff+pid"]
 SCENARIOS = ["step", "tracking", "disturbance"]
 
 
@@ -69,7 +72,7 @@ def main() -> None:
     ap.add_argument("--budget", default="100%")
     ap.add_argument("--models", type=Path, default=None,
                     help="reuse a `tecctl fit --model both` directory instead of fitting")
-    ap.add_argument("--controllers", default=",".join(PAPER_CONTROLLERS))
+    ap.add_argument("--controllers", default=",".join(PAPER_CONTROLLERS + ESTIMATED))
     ap.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the closed loops")
     args = ap.parse_args()
     out: Path = args.out
@@ -88,10 +91,21 @@ def main() -> None:
         run([*tecctl, "fit", str(log_dir), "--budget", args.budget, "--model", "both", "--out",
              str(models_dir), "--force", "--json"])
         timings["fit_s"] = time.perf_counter() - t0
-    models = {k: load_predictor(models_dir / k) for k in ("pinn", "nn")}
+    models: dict[str, Any] = {k: load_predictor(models_dir / k) for k in ("pinn", "nn")}
     fit_meta = {k: m.meta.get("metrics", {}) for k, m in models.items()}
+    try:
+        from tecctl.surrogate.artifact import load_greybox
 
-    names = [c.strip() for c in args.controllers.split(",")]
+        gb = load_greybox(models_dir)
+        models["greybox"] = gb
+        models["estimator_options"] = {"meas_std_k": 0.002, "q_dist_w": 3e-3}
+        fit_meta["greybox"] = {"validation_rmse_mk": gb.validation_rmse_mk,
+                               "fraction_used": gb.fraction_used}
+    except Exception as exc:  # no grey-box in the artifact: the estimator rows are skipped
+        print(f"no grey-box model ({exc}); skipping {', '.join(ESTIMATED)}", flush=True)
+
+    names = [c.strip() for c in args.controllers.split(",")
+             if c.strip() not in ESTIMATED or "greybox" in models]
     results: dict[str, dict[str, dict[str, float]]] = {}
     for scen_name in SCENARIOS:
         scen = load_scenario(scen_name)
@@ -163,6 +177,21 @@ def write_report(path: Path, args: Any, results: dict[str, Any], fit_meta: dict[
                  f"{f(p[1])} | {f(r['rmse_mk'], 2)} / {f(p[2])} | {f(r['stability_mk'], 2)} / "
                  f"{f(p[3])} | {f(r['ss_error_mk'], 2)} |")
 
+    est = [n for n in names if n in ESTIMATED]
+    if est:
+        gb = fit_meta.get("greybox", {})
+        L.append("\n## Hidden-node estimation (tecctl's estimator-fed controllers)\n")
+        L.append(f"Grey-box model identified by `tecctl fit` on the same budget: free-run "
+                 f"validation RMSE {gb.get('validation_rmse_mk', float('nan')):.2f} mK on held-out "
+                 f"runs ({100 * gb.get('fraction_used', float('nan')):.1f} % of the sweep used). "
+                 "RMSE of the Kalman estimates of the unmeasured nodes against the simulator's "
+                 "truth, over each scenario:\n")
+        L.append("| controller | " + " | ".join(f"{s}: T_m / T_h (mK)" for s in SCENARIOS) + " |")
+        L.append("|---|" + "---|" * len(SCENARIOS))
+        for n in est:
+            L.append(f"| {n} | " + " | ".join(
+                f"{f(results[s][n].get('tm_est_rmse_mk'), 2)} / "
+                f"{f(results[s][n].get('th_est_rmse_mk'), 2)}" for s in SCENARIOS) + " |")
     L.append("\n## The paper's headline ratios (PINN+PID against PID)\n")
     if "pinn+pid" in names and "pid" in names:
         st, tr, di = results["step"], results["tracking"], results["disturbance"]
@@ -214,6 +243,10 @@ DISCUSSION = """\
   peak deviation gains less than its recovery time.
 - **IS-PID is not better than PID here** (the paper has it 20-25 % better): with bumpless starts
   the plain PID never winds up, so separating the integrator only delays it.
+- **Estimator-fed rows** (`ukf+ff+pid`, `ekf+ff+pid`) are not in the paper: same blend and
+  reference trajectory, but the feedforward inverts the identified three-node model at the
+  Kalman-estimated hidden state and the PID sees the filtered T_c. They trade a slightly larger
+  disturbance peak (the injected current pulse is not in the model) for the lowest noise p-p.
 - **NN+PID ≈ PINN+PID.** With lags and the full budget both surrogates reach R² > 0.999 (see
   surrogate.md), so their feedforwards are nearly identical; the paper's NN+PID gap comes from
   its NN's poorer fit.
