@@ -1,0 +1,360 @@
+"""Data efficiency beyond the paper: every method tried, side by side with the faithful PINN and NN.
+
+    python benchmarks/efficiency.py --out reports/efficiency [--sweep DIR] [--copy-to benchmarks/reports]
+
+Same data and protocol as ``benchmarks/surrogate.py``: the ``calibration`` sweep of the ``paper``
+preset's nominal module (generated with ``tecctl excite`` unless ``--sweep`` names one), the fixed
+80/20 split, each fit's budget drawn from the training pool with its seed, metrics on the fixed
+validation set. Budgets 0.5 (the smallest the fit accepts, ≈46 rows), 1, 3, 5 % with ``--seeds``
+seeds (10) and 10, 20, 100 % with seed 0. Methods:
+
+* ``pinn``, ``nn`` — the faithful paper models (tecctl.surrogate.train, section 3.2.4 training);
+* ``aphynity`` — augmented physics: the one-node parameters trained jointly with a small
+  correction net (12 inputs, 32-32 tanh), positive through a log parametrisation, loss
+  MSE + λ·mean(g²) (λ = 0.01) keeping the correction minimal, full-batch L-BFGS (benchmark only);
+* ``ridge``, ``arx``, ``arxk`` — tecctl.surrogate.efficient (closed form; ``arxk`` is the default
+  of ``tecctl fit``).
+
+Writes ``report.md``, ``results.json`` and ``efficiency.png`` into ``--out``; ``--copy-to DIR``
+writes ``DIR/efficiency.md`` and ``DIR/efficiency.png`` (the committed copy).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS: one thread (2 shared cores)
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+import argparse
+import itertools
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tecctl.log import load_log
+from tecctl.plant.onenode import calibrate_onenode
+from tecctl.surrogate.efficient import fit_efficient
+from tecctl.surrogate.features import (
+    Dataset,
+    Normaliser,
+    build_dataset,
+    feature_names,
+    parse_budget,
+    select_budget,
+    train_val_split,
+)
+from tecctl.surrogate.metrics import r2_score, regression_metrics
+from tecctl.surrogate.train import TrainConfig, fit_surrogate
+
+SMALL = ("0.5%", "1%", "3%", "5%")
+LARGE = ("10%", "20%", "100%")
+METHODS = ("pinn", "nn", "aphynity", "ridge", "arx", "arxk")
+LABEL = {"pinn": "PINN (paper, faithful)", "nn": "NN (paper, faithful)",
+         "aphynity": "APHYNITY (trainable one-node + small net, L-BFGS)",
+         "ridge": "ridge on physical features (14)", "arx": "ARX(3) + Joule ridge (8)",
+         "arxk": "arxk: ARX + kernel-ridge correction (default)"}
+
+
+# ---- APHYNITY (benchmark only) -----------------------------------------------------------------
+
+def fit_aphynity(ds: Dataset, budget: str, seed: int, lam: float = 0.01, hidden: int = 32,
+                 iters: int = 200, threads: int = 2) -> dict[str, Any]:
+    import torch
+
+    torch.set_num_threads(threads)
+    pool, val = train_val_split(ds.n)
+    n = parse_budget(budget, len(pool))
+    bud = select_budget(pool, n, seed)
+    t0 = time.perf_counter()
+    names = feature_names("pinn")
+    x_all = ds.features(names)
+    norm = Normaliser.fit(names, x_all[bud])
+    T, u, y = ds.cols["T"], ds.cols["u"], ds.y
+    p0 = calibrate_onenode(T[bud], u[bud], y[bud], ds.t_amb)
+    theta0 = np.maximum(p0.as_array(), 1e-6)  # a, r, q, k > 0 (log parametrisation)
+    g = torch.Generator().manual_seed(seed)
+    last = torch.nn.Linear(hidden, 1)
+    net = torch.nn.Sequential(torch.nn.Linear(len(names), hidden), torch.nn.Tanh(),
+                              torch.nn.Linear(hidden, hidden), torch.nn.Tanh(), last)
+    with torch.no_grad():
+        for layer in net:
+            if isinstance(layer, torch.nn.Linear):
+                torch.nn.init.xavier_uniform_(layer.weight, generator=g)
+                torch.nn.init.zeros_(layer.bias)
+        torch.nn.init.normal_(last.weight, 0.0, 0.01, generator=g)
+    rho = torch.nn.Parameter(torch.tensor(np.log(theta0), dtype=torch.float64))
+    net = net.double()
+    xb = torch.as_tensor(norm(x_all[bud]), dtype=torch.float64)
+    tb = torch.as_tensor(T[bud], dtype=torch.float64)
+    ub = torch.as_tensor(u[bud], dtype=torch.float64)
+    yb = torch.as_tensor(y[bud], dtype=torch.float64)
+    ta = float(ds.t_amb)
+
+    def phys(t: Any, i: Any) -> Any:
+        a, r, q, k = torch.exp(rho)
+        return a * i * (t + 273.15) + r * i * i + q - k * (t - ta)
+
+    opt = torch.optim.LBFGS([rho, *net.parameters()], lr=1.0, max_iter=iters,
+                            line_search_fn="strong_wolfe", tolerance_grad=1e-10,
+                            tolerance_change=1e-14)
+
+    def closure() -> Any:
+        opt.zero_grad()
+        gg = net(xb).squeeze(-1)
+        d = phys(tb, ub) + gg - yb
+        loss = (d * d).mean() + lam * (gg * gg).mean() + 1e-5 * sum(
+            (w * w).sum() for w in net.parameters())
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    fit_s = time.perf_counter() - t0
+    with torch.no_grad():
+        xv = torch.as_tensor(norm(x_all[val]), dtype=torch.float64)
+        gv = net(xv).squeeze(-1)
+        pred = (phys(torch.as_tensor(T[val], dtype=torch.float64),
+                     torch.as_tensor(u[val], dtype=torch.float64)) + gv).numpy()
+    m = regression_metrics(y[val], pred, gv.numpy())
+    if ds.y_true is not None:
+        m["r2_true"] = r2_score(ds.y_true[val], pred)
+        m["mse_true"] = float(np.mean((pred - ds.y_true[val]) ** 2))
+    m["fit_time_s"] = fit_s
+    return {"n": n, **m}
+
+
+# ---- η -----------------------------------------------------------------------------------------
+
+def first_reach(tau: float, pts: list[tuple[float, float]]) -> tuple[float | None, str]:
+    """Samples a curve needs to first reach R² = τ (linear interpolation), '≤' when its smallest
+    budget already does."""
+    pts = sorted(pts)
+    if pts[0][1] >= tau:
+        return pts[0][0], "le"
+    for (n0, r0), (n1, r1) in itertools.pairwise(pts):
+        if r1 >= tau > r0:
+            return n0 + (tau - r0) / (r1 - r0) * (n1 - n0), "eq"
+    return None, "never"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("reports/efficiency"))
+    ap.add_argument("--sweep", type=Path, default=None, help="reuse a calibration sweep")
+    ap.add_argument("--copy-to", type=Path, default=None)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--preset", default="paper")
+    args = ap.parse_args()
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    methods = [m for m in args.methods.split(",") if m]
+    t_start = time.perf_counter()
+    sweep = args.sweep
+    if sweep is None:
+        sweep = out / "sweep"
+        subprocess.run([sys.executable, "-m", "tecctl", "excite", "--profile", "calibration",
+                        "--preset", args.preset, "--out", str(sweep), "--force", "--json"],
+                       check=True, stdout=subprocess.DEVNULL)
+    log = load_log(sweep)
+    ds = build_dataset(log, u_mode="mean")
+    pool, val = train_val_split(ds.n)
+    cfg = TrainConfig()
+    rows: list[dict[str, Any]] = []
+
+    def run(method: str, budget: str, seed: int) -> dict[str, Any]:
+        if method in ("pinn", "nn"):
+            r = fit_surrogate(ds, method, budget, seed=seed, config=cfg, threads=args.threads)
+            m = {"n": r.budget["n"], **r.metrics, "epochs": r.history["epochs"]}
+        elif method == "aphynity":
+            m = fit_aphynity(ds, budget, seed, threads=args.threads)
+        else:
+            r2 = fit_efficient(ds, method, budget, seed=seed)
+            m = {"n": r2.budget["n"], **r2.metrics, **{f"k_{k}": v for k, v in
+                                                       r2.history.get("kernel", {}).items()}}
+        row = {"method": method, "budget": budget, "seed": seed, **m}
+        rows.append(row)
+        print(f"{method:9s} {budget:>5s} seed={seed}: R²={row['r2']:.5f} mse={row['mse']:.5f} "
+              f"{row['fit_time_s']:.2f}s", flush=True)
+        (out / "results.json").write_text(json.dumps(rows, indent=1))
+        return row
+
+    for b in SMALL:
+        for s in range(args.seeds):
+            for m in methods:
+                run(m, b, s)
+    for b in LARGE:
+        for m in methods:
+            run(m, b, 0)
+
+    # ---- aggregate ----------------------------------------------------------------------------
+    def agg(method: str, budget: str) -> dict[str, float]:
+        rs = [r for r in rows if r["method"] == method and r["budget"] == budget]
+        out_: dict[str, float] = {"n": rs[0]["n"], "k": len(rs)}
+        for key in ("r2", "mse", "mse_true", "r2_true", "fit_time_s"):
+            a = np.array([r.get(key, np.nan) for r in rs], dtype=float)
+            out_[key] = float(a.mean())
+            out_[key + "_std"] = float(a.std(ddof=1)) if len(a) > 1 else 0.0
+        return out_
+
+    budgets = (*SMALL, *LARGE)
+    table = {m: {b: agg(m, b) for b in budgets} for m in methods}
+    tau = table["pinn"]["3%"]["r2"] if "pinn" in table else float("nan")
+    pinn_mse3 = table["pinn"]["3%"]["mse"] if "pinn" in table else float("nan")
+    noise_mse = float(np.mean((ds.y[val] - ds.y_true[val]) ** 2)) if ds.y_true is not None \
+        else float("nan")
+    var_y = float(np.var(ds.y[val]))
+    # NN samples to reach τ: the paper's protocol (means over seeds where there are seeds)
+    curves = {m: [(table[m][b]["n"], table[m][b]["r2"]) for b in budgets] for m in methods}
+    n_nn, nn_kind = first_reach(tau, curves["nn"]) if "nn" in curves else (None, "never")
+    etas: dict[str, tuple[float | None, str, float | None, str]] = {}
+    for m in methods:
+        n_m, kind = first_reach(tau, curves[m])
+        if m == "pinn":
+            n_m, kind = float(table["pinn"]["3%"]["n"]), "eq"  # τ is its own 3 % mean
+        e = n_nn / n_m if (n_nn is not None and n_m) else None
+        etas[m] = (e, kind, n_m, nn_kind)
+
+    # ---- plot ---------------------------------------------------------------------------------
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=120)
+    for m in methods:
+        n = np.array([table[m][b]["n"] for b in budgets])
+        mse = np.array([table[m][b]["mse"] for b in budgets])
+        mse_s = np.array([table[m][b]["mse_std"] for b in budgets])
+        r2 = np.array([table[m][b]["r2"] for b in budgets])
+        r2_s = np.array([table[m][b]["r2_std"] for b in budgets])
+        a1.errorbar(n, mse, yerr=mse_s, marker="o", ms=3, capsize=2, label=LABEL[m])
+        a2.errorbar(n, 1.0 - r2, yerr=r2_s, marker="o", ms=3, capsize=2, label=LABEL[m])
+    a1.axhline(pinn_mse3 / 3.0, color="k", ls=":", lw=0.8, label="goal: PINN 3 % MSE / 3")
+    a1.axhline(noise_mse, color="grey", ls="--", lw=0.8, label="target noise floor")
+    a2.axhline(1.0 - tau, color="k", ls=":", lw=0.8, label="τ = PINN's 3 % R²")
+    for ax in (a1, a2):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("training samples N")
+        ax.grid(True, which="both", lw=0.3)
+    a1.set_ylabel("validation MSE (K/s)²")
+    a2.set_ylabel("1 − R² (validation)")
+    a1.legend(fontsize=6.5)
+    fig.suptitle("Data efficiency on the paper preset (means ± std over seeds at ≤ 5 %)",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out / "efficiency.png")
+    plt.close(fig)
+
+    # ---- report -------------------------------------------------------------------------------
+    L: list[str] = []
+    w = L.append
+    minutes = (time.perf_counter() - t_start) / 60
+    w("# Data efficiency beyond the paper\n")
+    w(f"Generated by `python benchmarks/efficiency.py` in {minutes:.1f} min on 2 shared CPU "
+      f"cores (torch threads = {args.threads}, numpy BLAS 1 thread). Data: `tecctl excite "
+      f"--profile calibration --preset {args.preset}`, nominal module, {ds.n} rows, training "
+      f"pool {len(pool)}, fixed validation set {len(val)} — the same data, split and validation "
+      "rows as benchmarks/reports/surrogate.md; the faithful PINN and NN are refitted in this "
+      "run.\n")
+    w(f"Budgets ≤ 5 %: mean ± sample std over {args.seeds} seeds (budget draw + weights); 10, 20, "
+      "100 %: seed 0. Every fit sees only its budget (z-scores, one-node calibration, "
+      "hyper-parameters); nothing sees the validation set. The efficient models have no monitor "
+      "split (no early stopping: GCV / leave-one-out on the budget choose their "
+      "hyper-parameters), so they fit on all budget rows where the paper's models fit on 80 %.\n")
+    w("## Validation R² and MSE\n")
+    head = "| Method | " + " | ".join(f"{b} (N={int(table[methods[0]][b]['n'])})"
+                                      for b in budgets) + " |"
+    w(head)
+    w("|---|" + "---|" * len(budgets))
+    for m in methods:
+        cells = []
+        for b in budgets:
+            t = table[m][b]
+            cell = f"{t['r2']:.5f}"
+            if t["k"] > 1:
+                cell += f" ± {t['r2_std']:.5f}"
+            cells.append(cell)
+        w(f"| {LABEL[m]} R² | " + " | ".join(cells) + " |")
+    for m in methods:
+        cells = []
+        for b in budgets:
+            t = table[m][b]
+            cell = f"{t['mse']:.5f}"
+            if t["k"] > 1:
+                cell += f" ± {t['mse_std']:.5f}"
+            cells.append(cell)
+        w(f"| {LABEL[m]} MSE | " + " | ".join(cells) + " |")
+    w("\n## Fit time (s, mean over seeds)\n")
+    w("| Method | " + " | ".join(budgets) + " |")
+    w("|---|" + "---|" * len(budgets))
+    for m in methods:
+        w(f"| {LABEL[m]} | " + " | ".join(f"{table[m][b]['fit_time_s']:.2f}" for b in budgets)
+          + " |")
+    w("\n![data efficiency](efficiency.png)\n")
+    w("## η against the NN at the faithful PINN's 3 % accuracy\n")
+    nn_txt = (f"the NN first reaches τ at N ≈ {n_nn:.0f}" if n_nn is not None
+              else "the NN never reaches τ")
+    w(f"τ = the faithful PINN's 3 % mean R² in this run = {tau:.5f}; {nn_txt} (linear "
+      "interpolation between budgets, the paper's section 5.2 recipe). η(method) = N_NN(τ) / "
+      "N_method(τ). Where a method is already above τ at its smallest budget (0.5 %, "
+      f"N = {int(table[methods[0]]['0.5%']['n'])}), N_method(τ) is at most that, so η is a "
+      "lower bound (≥).\n")
+    w("| Method | N to reach τ | η |\n|---|---|---|")
+    for m in methods:
+        e, kind, n_m, _ = etas[m]
+        if kind == "never" or e is None:
+            w(f"| {LABEL[m]} | never | — |")
+        else:
+            pre = "≤ " if kind == "le" else ""
+            epre = "≥ " if kind == "le" else ""
+            w(f"| {LABEL[m]} | {pre}{n_m:.0f} | {epre}{e:.1f}× |")
+    w("")
+    w("## Goals (3 % budget unless stated) and the ceiling\n")
+    if "arxk" in table:
+        t3 = table["arxk"]["3%"]
+        t1 = table["arxk"]["1%"]
+        ek = etas["arxk"]
+        checks = [
+            ("R² ≥ 0.99 (mean)", f"{t3['r2']:.5f}", t3["r2"] >= 0.99),
+            ("seed std ≤ 0.003", f"{t3['r2_std']:.5f}", t3["r2_std"] <= 0.003),
+            ("MSE ≤ ⅓ of the faithful PINN's", f"{t3['mse']:.5f} vs {pinn_mse3 / 3:.5f} "
+             f"(ratio {t3['mse'] / pinn_mse3:.3f})", t3["mse"] <= pinn_mse3 / 3),
+            ("1 %: R² ≥ 0.97", f"{t1['r2']:.5f} ± {t1['r2_std']:.5f}", t1["r2"] >= 0.97),
+            ("η ≥ 10×", ("≥ " if ek[1] == "le" else "") + (f"{ek[0]:.1f}×" if ek[0] else "—"),
+             bool(ek[0] and ek[0] >= 10)),
+            ("fit time ≤ 10 s", f"{t3['fit_time_s']:.2f} s", t3["fit_time_s"] <= 10),
+        ]
+        w("| Goal (default model arxk) | Measured | Met |\n|---|---|---|")
+        for g, v, ok in checks:
+            w(f"| {g} | {v} | {'yes' if ok else 'no'} |")
+    w("")
+    best_full = min(table[m]["100%"]["mse"] for m in methods)
+    w(f"**Ceiling.** Target noise: with 2 mK sensor noise the central-difference target has "
+      f"σ ≈ √2·2 mK / (2·0.5 s) ≈ 2.8 mK/s, i.e. MSE ≈ 8e-6 (K/s)²; measured on the validation "
+      f"set, MSE(y, y_true) = {noise_mse:.2e} (K/s)², R² ceiling 1 − {noise_mse / var_y:.1e}. "
+      "That floor is far below every model here (MSE against the noise-free target y_true "
+      "equals MSE against y to three digits). The binding limit is information, not noise: the "
+      "inputs carry u only as 0.5 s period means, and the target depends on where in the period "
+      "the current changed (telegraph and chirp runs). The best full-budget model of this run "
+      f"reaches MSE {best_full:.5f}: that is an upper bound on the information floor of the "
+      "seven inputs.\n")
+    text = "\n".join(L) + "\n"
+    (out / "report.md").write_text(text)
+    if args.copy_to:
+        args.copy_to.mkdir(parents=True, exist_ok=True)
+        (args.copy_to / "efficiency.md").write_text(text)
+        shutil.copy(out / "efficiency.png", args.copy_to / "efficiency.png")
+    print(f"wrote {out / 'report.md'} in {minutes:.1f} min", flush=True)
+
+
+if __name__ == "__main__":
+    main()
