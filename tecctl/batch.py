@@ -301,11 +301,11 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
                     raise ConfigError(f"module {serial} appears twice in this batch ({seen[serial]} "
                                       f"and {log}); fit one of them")
                 seen[serial] = str(log)
+                h = precheck_fit(db, log, serial, force) if db is not None else sweep_sha256(log)
                 out = Path(out_root) / serial
                 if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
                     raise ConfigError(f"output {out} exists and is not empty (use --force to "
                                       "overwrite)")
-                h = precheck_fit(db, log, serial, force) if db is not None else sweep_sha256(log)
             except TecctlError as exc:
                 refused.append(ModuleResult(serial=serial, log=str(log), out=None, ok=False,
                                             error=str(exc)))
@@ -434,14 +434,15 @@ def _run_dask(tasks: list[FitTask], address: str, fn: Worker
     try:
         futures = {client.submit(fn, t, key=f"{t.key()}-{os.getpid()}-{time.time_ns()}",
                                  pure=False): t for t in tasks}
-        for fut in as_completed(futures):
-            t = futures[fut]
-            try:
-                res = fut.result()
-            except Exception as exc:  # KilledWorker (the worker died, repeatedly), lost worker, …
-                name = type(exc).__name__
-                msg = DIED if name == "KilledWorker" else f"worker error {name}: {exc}"
-                res = {"ok": False, "error": msg, "worker": "?"}
-            yield t, res
+        with client.as_current():  # as_completed finds the client here (not set as default)
+            for fut in as_completed(futures):
+                t = futures[fut]
+                try:
+                    res = fut.result()
+                except Exception as exc:  # KilledWorker (the worker died, again), lost worker…
+                    name = type(exc).__name__
+                    msg = DIED if name == "KilledWorker" else f"worker error {name}: {exc}"
+                    res = {"ok": False, "error": msg, "worker": "?"}
+                yield t, res
     finally:
         client.close()

@@ -50,21 +50,22 @@ def list_modules(lot: Annotated[str | None, typer.Option(help="Only this lot.")]
                          "failed_checks": (r["fit"]["acceptance"] or {}).get("failed", [])
                          if r["fit"] else [], **fit_figures(r["fit"])} for r in rows])
             return
-        t = Table(title=f"{len(rows)} modules in {cdb.path}" + (f", lot {lot}" if lot else ""))
-        for c in ("module", "lot", "sweeps", "fits", "fitted", "station", "R²", "grey-box mK",
-                  "settle s", "verdict"):
-            t.add_column(c, justify="left" if c in ("module", "lot", "fitted", "station",
-                                                     "verdict") else "right", no_wrap=True)
+        t = Table(box=None, title=f"{len(rows)} modules in {cdb.path}" + (f", lot {lot}" if lot else ""))
+        for c in ("module", "lot", "sweeps", "fits", "fitted (UTC)", "R²", "GB mK", "settle s",
+                  "verdict"):
+            t.add_column(c, justify="left" if c in ("module", "lot", "fitted (UTC)",
+                                                     "verdict") else "right",
+                         no_wrap=c != "verdict", min_width=12 if c == "verdict" else None)
         for r in rows:
             fit = r["fit"]
             fig = fit_figures(fit)
             verdict = "—" if fit is None else (fit["verdict"] or "none")
             if fit is not None and fit["verdict"] == "fail":
-                verdict = "FAIL " + ",".join(c.split("[")[0] for c in
-                                             (fit["acceptance"] or {}).get("failed", []))
+                verdict = "FAIL " + ", ".join(c.split("[")[0] for c in
+                                              (fit["acceptance"] or {}).get("failed", []))
             t.add_row(r["serial"], r["lot"] or "—", str(r["sweeps"]), str(r["fits"]),
-                      fit["finished_at"][:19] if fit else "—", fit["station"] if fit else "—",
-                      " ".join(_f(x) for x in fig.get("r2", {}).values()) or "—",
+                      fit["finished_at"][:16].replace("T", " ") if fit else "—",
+                      " ".join(_f(x, ".3f") for x in fig.get("r2", {}).values()) or "—",
                       _f(fig.get("greybox_rmse_mk"), ".2f"), _f(fig.get("settling_s"), ".2f"),
                       verdict)
         out_console.print(t)
@@ -86,30 +87,32 @@ def show(serial: Annotated[str, typer.Argument(help="Module serial number.")],
             return
         out_console.print(f"[bold]{serial}[/]  lot {mod['lot'] or '—'}  first seen "
                           f"{mod['first_seen'][:19]}  last {mod['last_seen'][:19]}  ({cdb.path})")
-        t = Table()
-        for c in ("run", "kind", "when", "station", "status", "what", "verdict"):
-            t.add_column(c)
         for r in runs:
-            what = ""
-            if r["kind"] == "excite":
-                what = f"{r['log_path']} sha256 {(r['log_sha256'] or '')[:12]}"
-            elif r["kind"] == "fit":
-                fig = fit_figures(r)
-                what = (f"{r['model_path'] or '—'} budget {r['budget']} R² "
-                        f"{' '.join(_f(x) for x in fig.get('r2', {}).values()) or '—'}")
-                if fig.get("greybox_rmse_mk") is not None:
-                    what += f", grey-box {_f(fig['greybox_rmse_mk'], '.2f')} mK"
-                if fig.get("settling_s") is not None:
-                    what += f", settle {_f(fig['settling_s'], '.2f')} s"
-                if r.get("superseded_by"):
-                    what += f" [superseded by run {r['superseded_by']}]"
-            elif r["kind"] == "control":
-                ctl = r["metrics"]
-                what = ", ".join(f"{k} settle {_f(v.get('settling_s'), '.2f')} s"
-                                 for k, v in ctl.items() if isinstance(v, dict))
-            verdict = r["verdict"] or ""
+            verdict = f"  verdict {r['verdict']}" if r["verdict"] else ""
             if r["verdict"] == "fail":
                 verdict += " (" + ", ".join((r["acceptance"] or {}).get("failed", [])) + ")"
-            t.add_row(str(r["id"]), r["kind"], r["finished_at"][:19], r["station"],
-                      r["status"] + (f": {r['error']}" if r["error"] else ""), what, verdict)
-        out_console.print(t)
+            sup = f"  (superseded by run {r['superseded_by']})" if r.get("superseded_by") else ""
+            status = r["status"] + (f": {r['error']}" if r["error"] else "")
+            out_console.print(f"run {r['id']:<4} {r['kind']:<7} {r['finished_at'][:19]}  "
+                              f"{r['station']}  {status}{verdict}{sup}", highlight=False,
+                              markup=False, soft_wrap=True)
+            lines = []
+            if r["log_path"]:
+                lines.append(f"sweep {r['log_path']}  sha256 {(r['log_sha256'] or '')[:16]}")
+            if r["model_path"]:
+                lines.append(f"model {r['model_path']}  sha256 {(r['model_sha256'] or '')[:16]}")
+            if r["kind"] == "fit" and r["status"] == "ok":
+                fig = fit_figures(r)
+                what = (f"budget {r['budget']}  R² "
+                        + " ".join(f"{v} {_f(x)}" for v, x in fig.get("r2", {}).items()))
+                if fig.get("greybox_rmse_mk") is not None:
+                    what += f"  grey-box {_f(fig['greybox_rmse_mk'], '.2f')} mK"
+                if fig.get("settling_s") is not None:
+                    what += f"  step settling {_f(fig['settling_s'], '.2f')} s"
+                lines.append(what)
+            elif r["kind"] == "control":
+                lines.append(", ".join(f"{k} settling {_f(v.get('settling_s'), '.2f')} s"
+                                       for k, v in r["metrics"].items() if isinstance(v, dict)))
+            for ln in lines:
+                out_console.print(f"           {ln}", highlight=False, markup=False,
+                                  soft_wrap=True)
