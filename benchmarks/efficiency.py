@@ -55,9 +55,10 @@ from tecctl.surrogate.train import TrainConfig, fit_surrogate
 
 SMALL = ("0.5%", "1%", "3%", "5%")
 LARGE = ("10%", "20%", "100%")
-METHODS = ("pinn", "nn", "aphynity", "ridge", "arx", "arxk")
+METHODS = ("pinn", "nn", "aphynity", "greybox", "ridge", "arx", "arxk")
 LABEL = {"pinn": "PINN (paper, faithful)", "nn": "NN (paper, faithful)",
          "aphynity": "APHYNITY (trainable one-node + small net, L-BFGS)",
+         "greybox": "grey-box three-node, free run (see note)",
          "ridge": "ridge on physical features (14)", "arx": "ARX(3) + Joule ridge (8)",
          "arxk": "arxk: ARX + kernel-ridge correction (default)"}
 
@@ -129,6 +130,70 @@ def fit_aphynity(ds: Dataset, budget: str, seed: int, lam: float = 0.01, hidden:
     return {"n": n, **m}
 
 
+# ---- the identified three-node grey-box model as a predictor (benchmark only) ---------------
+
+def row_positions(log: Any, ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(index into log.runs(), decimated index k) of every dataset row, as build_dataset makes
+    them (k = 2 lags … n − 2 of each long-enough run)."""
+    from tecctl.surrogate.features import DECIMATE
+
+    need = 2 * ds.lag_steps
+    ri, ki = [], []
+    for j, r in enumerate(log.runs()):
+        n = len(r["tc_c"][::DECIMATE])
+        if n < need + 2:
+            continue
+        k = np.arange(need, n - 1)
+        ri.append(np.full(len(k), j))
+        ki.append(k)
+    return np.concatenate(ri), np.concatenate(ki)
+
+
+def fit_greybox(log: Any, ds: Dataset, budget: str, seed: int) -> dict[str, Any]:
+    """Identify the three-node model (tecctl.estimate.greybox) on the same *fraction* of the
+    sweep — as contiguous run prefixes of raw 0.1 s samples, which output-error identification
+    needs — then predict every row's central difference from the model's free run over the run's
+    logged current (from its settled start: it uses the run's whole current history, not the
+    seven inputs). Scored on the validation rows outside its training segments."""
+    from tecctl.estimate.greybox import (
+        Segment,
+        _make_batch,
+        choose_substeps,
+        identify,
+        simulate_batch,
+    )
+    from tecctl.surrogate.features import DECIMATE
+
+    pool, val = train_val_split(ds.n)
+    n = parse_budget(budget, len(pool))
+    frac = n / len(pool)
+    t0 = time.perf_counter()
+    res = identify(log, budget=None if frac >= 1.0 else frac, seed=seed)
+    fit_s = time.perf_counter() - t0
+    runs = log.runs()
+    dt = log.period
+    batch = _make_batch(runs, [Segment(k, len(runs[k]["t_s"])) for k in range(len(runs))])
+    sim = simulate_batch(res.params, batch.tc0, batch.current, dt, choose_substeps(res.params, dt))
+    full = np.vstack([batch.tc0[None, :], sim])  # Tc at samples 0..n-1 of each run (padded)
+    ri, ki = row_positions(log, ds)
+    h = ds.step_s
+    pred_all = (full[DECIMATE * (ki + 1), ri] - full[DECIMATE * (ki - 1), ri]) / (2.0 * h)
+    seg_len = {int(a): int(b) for a, b in res.fit["segments"]}
+    used = np.array([DECIMATE * (k + 1) < seg_len.get(int(r), 0) for r, k in zip(ri, ki,
+                                                                                 strict=True)])
+    ev = val[~used[val]]
+    pred = pred_all[ev]
+    m = regression_metrics(ds.y[ev], pred)
+    if ds.y_true is not None:
+        m["r2_true"] = r2_score(ds.y_true[ev], pred)
+        m["mse_true"] = float(np.mean((pred - ds.y_true[ev]) ** 2))
+    m["fit_time_s"] = fit_s
+    m["n_eval"] = len(ev)
+    m["raw_samples_used"] = int(res.fit["n_samples_used"])
+    m["free_run_validation_mk"] = float(res.validation_rmse_mk)
+    return {"n": n, **m}
+
+
 # ---- η -----------------------------------------------------------------------------------------
 
 def first_reach(tau: float, pts: list[tuple[float, float]]) -> tuple[float | None, str]:
@@ -152,6 +217,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--preset", default="paper")
+    ap.add_argument("--merge", type=Path, nargs="*", default=None,
+                    help="results.json files of earlier runs on the same sweep: keep their rows, "
+                         "fit only the (method, budget, seed) they lack")
     args = ap.parse_args()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -168,13 +236,21 @@ def main() -> None:
     pool, val = train_val_split(ds.n)
     cfg = TrainConfig()
     rows: list[dict[str, Any]] = []
+    if args.merge is not None:
+        rows = [r for f in args.merge for r in json.loads(f.read_text())
+                if r["method"] in methods]
+    done = {(r["method"], r["budget"], r["seed"]) for r in rows}
 
-    def run(method: str, budget: str, seed: int) -> dict[str, Any]:
+    def run(method: str, budget: str, seed: int) -> dict[str, Any] | None:
+        if (method, budget, seed) in done:
+            return None
         if method in ("pinn", "nn"):
             r = fit_surrogate(ds, method, budget, seed=seed, config=cfg, threads=args.threads)
             m = {"n": r.budget["n"], **r.metrics, "epochs": r.history["epochs"]}
         elif method == "aphynity":
             m = fit_aphynity(ds, budget, seed, threads=args.threads)
+        elif method == "greybox":
+            m = fit_greybox(log, ds, budget, seed)
         else:
             r2 = fit_efficient(ds, method, budget, seed=seed)
             m = {"n": r2.budget["n"], **r2.metrics, **{f"k_{k}": v for k, v in
@@ -264,7 +340,9 @@ def main() -> None:
       f"--profile calibration --preset {args.preset}`, nominal module, {ds.n} rows, training "
       f"pool {len(pool)}, fixed validation set {len(val)} — the same data, split and validation "
       "rows as benchmarks/reports/surrogate.md; the faithful PINN and NN are refitted in this "
-      "run.\n")
+      "run." + (f" Rows merged from {', '.join(map(str, args.merge))} (earlier invocations on "
+                "the same sweep); the time above is this invocation's." if args.merge else "")
+      + "\n")
     w(f"Budgets ≤ 5 %: mean ± sample std over {args.seeds} seeds (budget draw + weights); 10, 20, "
       "100 %: seed 0. Every fit sees only its budget (z-scores, one-node calibration, "
       "hyper-parameters); nothing sees the validation set. The efficient models have no monitor "
@@ -337,7 +415,8 @@ def main() -> None:
         for g, v, ok in checks:
             w(f"| {g} | {v} | {'yes' if ok else 'no'} |")
     w("")
-    best_full = min(table[m]["100%"]["mse"] for m in methods)
+    rowwise = [m for m in methods if m != "greybox"]
+    best_full = min(table[m]["100%"]["mse"] for m in rowwise)
     w(f"**Ceiling.** Target noise: with 2 mK sensor noise the central-difference target has "
       f"σ ≈ √2·2 mK / (2·0.5 s) ≈ 2.8 mK/s, i.e. MSE ≈ 8e-6 (K/s)²; measured on the validation "
       f"set, MSE(y, y_true) = {noise_mse:.2e} (K/s)², R² ceiling 1 − {noise_mse / var_y:.1e}. "
@@ -347,6 +426,45 @@ def main() -> None:
       "the current changed (telegraph and chirp runs). The best full-budget model of this run "
       f"reaches MSE {best_full:.5f}: that is an upper bound on the information floor of the "
       "seven inputs.\n")
+    if "greybox" in table:
+        g3 = table["greybox"]["3%"]
+        w(f"The grey-box row shows the other side of that limit: the identified three-node model, "
+          f"free-running over each run's logged 0.1 s current from its settled start, predicts "
+          f"the central difference to MSE {g3['mse']:.2e} at 3 % (against y_true "
+          f"{g3['mse_true']:.1e}) — at the target-noise floor. It is not a seven-input "
+          "surrogate: it uses the run's whole current history at 0.1 s, which the rows (and "
+          "the controller's surrogate interface) reduce to three 0.5 s means. It is the right "
+          "model where that history is available (the ukf/ekf+ff+pid controllers use it), and "
+          "the proof that the seven-input models' floor is the inputs', not the plant's.\n")
+    w("## Notes on the methods\n")
+    w("- **arxk** (winner, `tecctl fit` default): the exact discrete-time structure of a "
+      "third-order linear plant is ARX(3), whose regressors are exactly the paper's lagged "
+      "inputs; adding the Joule term u² gives 8 coefficients (ridge, λ by GCV). A kernel-ridge "
+      "correction (RBF on the z-scored T, T_lag1, T_lag2, u, u_lag1, u_lag2; length scale and λ "
+      "by closed-form leave-one-out on the budget; subset of regressors on 600 seeded centres "
+      "above 600 rows) fits what the ARX part leaves. Closed form: milliseconds at 3 %.")
+    w("- **grey-box** (\"3 %\" for it): the same fraction of the sweep, but as contiguous run "
+      "prefixes of raw 0.1 s samples (output-error identification needs trajectories, not "
+      "isolated rows): at 3 % that is ≈ 1760 raw readings in ≈ 6 segments against the "
+      "surrogates' 277 isolated rows. Scored on the validation rows outside its segments; "
+      "its fit time is the identification's.")
+    w("- **APHYNITY**: the four one-node coefficients (log-parametrised, positive) trained "
+      "jointly with a 12-input 32-32 tanh correction, loss MSE + 0.01·mean(g²) + 1e-5·‖w‖², "
+      "full-batch L-BFGS (200 iterations, float64), no monitor split.")
+    w("- Explored on the same sweep and split but not carried into this table (exploration "
+      "scripts, 10 seeds unless noted): Huber-weighted ARX (3 % MSE 0.00552 vs 0.00523 for "
+      "least squares: the heavy-tailed residuals are the information limit, not outliers); "
+      "larger polynomial ridges — full quadratic + Peltier/Joule cubic terms (34 regressors, "
+      "GCV) 0.00774 at 3 %, all 84 cubic monomials 0.01265 at 3 % but 0.00245 at 100 %; greedy "
+      "forward selection on half of the pool scored on the other half: of all quadratic and "
+      "cubic terms only u² matters much (linear ARX 0.0221 → + u² 0.0047), the next fifteen "
+      "terms together gain 0.001; ARX + a Gaussian process on the residual with ARD length "
+      "scales by maximum marginal likelihood: 0.00491 at 3 % (5 seeds) but ≈ 56 s per fit, "
+      "no better than the LOO kernel ridge; kernel inputs as differences (T − T_lag1, …) "
+      "0.00480, without absolute T 0.00456, raw 0.00463 (kept: raw).")
+    w("- Where the residual is (100 % budget, cubic polynomial, per profile family, validation "
+      "MSE): telegraph 0.0101, chirp 0.0022, random walk 0.0014, sine 0.0006, step 0.0003, ramp "
+      "0.00006 — current switching at unknown instants inside a 0.5 s period.\n")
     text = "\n".join(L) + "\n"
     (out / "report.md").write_text(text)
     if args.copy_to:
