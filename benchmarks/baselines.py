@@ -104,7 +104,12 @@ def run_all(args: argparse.Namespace) -> None:
 
 
 def compute_bounds(preset: str) -> dict[str, Any]:
-    from tecctl.control.bounds import disturbance_bound, min_settling_time, noise_floor
+    from tecctl.control.bounds import (
+        disturbance_bound,
+        min_settling_time,
+        noise_floor,
+        settling_bracket,
+    )
 
     p = module_params(preset, FIT_ON)
     out: dict[str, Any] = {}
@@ -115,6 +120,12 @@ def compute_bounds(preset: str) -> dict[str, Any]:
     out["tracking"] = {"settling_each_s": [c["settling_s"] for c in changes],
                        "settling_mean_s": float(np.mean([c["settling_s"] for c in changes])),
                        "settling_nonlinear_each_s": [c["settling_nonlinear_s"] for c in changes]}
+    out["step"]["bracket"] = settling_bracket(p, 25.0, 27.0)
+    brackets = [settling_bracket(p, a[1], b[1]) for a, b in itertools.pairwise(tr)]
+    out["tracking"]["bracket"] = {
+        "lower_s": float(np.mean([x["lower_s"] for x in brackets])),
+        "upper_s": float(np.mean([x["upper_s"] for x in brackets])),
+        "each": brackets}
     out["disturbance"] = disturbance_bound(p, 25.0, 0.4, 1.0)
     out["noise_floor"] = [noise_floor(f) for f in (0.5, 1.0, 2.0)]
     return out
@@ -181,14 +192,25 @@ def write_report(out: Path) -> None:
                     L.append(f"| **bound** (true model, reacts 1 period late) | — | — | — | — | — "
                              f"| {f(bb.get('peak_dev_mk'), 1)} | {f(bb.get('recovery_s'))} | — |")
                 else:
-                    L.append(f"| **time-optimal bound** | {f(bb.get(sk))} | — | — | — | — | — | — "
-                             "| — |")
+                    br = bb.get("bracket", {})
+                    L.append(f"| **time-optimal settling, certified bracket** (true nonlinear "
+                             f"plant) | {f(br.get('lower_s'))} – {f(br.get('upper_s'))} | — | — "
+                             "| — | — | — | — | — |")
+                    L.append(f"| time-optimal estimate (LP, linearised) | {f(bb.get(sk))} | — | — "
+                             "| — | — | — | — | — |")
         if "noise_floor" in b:
             nf = {round(x["bandwidth_hz"], 1): x for x in b["noise_floor"]}
             L.append("\nNoise floor (2 mK white sensor noise through an ideal first-order loop): "
                      + "; ".join(f"{k:g} Hz: p-p {v['stability_pp_mk']:.2f} mK, mean |e| "
                                  f"{v['mean_abs_mk']:.2f} mK, RMS {v['rms_mk']:.2f} mK"
                                  for k, v in nf.items()) + ".")
+        if "step" in b and "bracket" in b["step"]:
+            L.append("\nThe certified bracket (`tecctl.control.bounds.settling_bracket`): the lower "
+                     "end is the first time T_c can reach the band at all (full current toward "
+                     "the setpoint); the upper end is the settling of an admissible policy on the "
+                     "true plant (a greedy dead-beat law at 10 ms). The optimum lies between; where "
+                     "the two coincide the bound is exact. Goals below are checked against the "
+                     "upper end (the optimum is no later) and, to be strict, the lower end.")
         if "step" in b:
             L.append(f"\nStep bound: LP solution {f(b['step']['settling_s'])} s; its re-simulation "
                      f"on the nonlinear plant settles at {f(b['step']['settling_nonlinear_s'])} s "
@@ -226,9 +248,11 @@ def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> str:
     for sc in ("step", "tracking"):
         sk = "settling_mean_s" if sc == "tracking" else "settling_s"
         best, at = g(sc, BEST, sk), g(sc, "autotuned-pid", sk)
-        bound = (b.get(sc) or {}).get(sk)
-        if best is not None and bound:
-            add(f"{sc}: settling / bound", ratio(best, bound), 1.5, ratio(best, bound) <= 1.5)
+        br = (b.get(sc) or {}).get("bracket")
+        if best is not None and br:
+            r_up, r_lo = ratio(best, br["upper_s"]), ratio(best, br["lower_s"])
+            add(f"{sc}: settling / optimal (vs bracket upper end)", r_up, 1.5, r_up <= 1.5)
+            add(f"{sc}: settling / optimal (vs bracket lower end, strict)", r_lo, 1.5, r_lo <= 1.5)
         if best is not None and at:
             add(f"{sc}: settling / autotuned", ratio(best, at), 0.5, ratio(best, at) <= 0.5)
     r = ratio(g("tracking", BEST, "rmse_mk"), g("tracking", "autotuned-pid", "rmse_mk"))

@@ -18,3 +18,18 @@ def test_grid_covers_horizon() -> None:
     g = Grid.make(0.01, 2.0, 4.0, 30.0)
     assert g.edges[0] == 0 and g.n_steps == g.edges[-1]
     assert g.expand(g.edges[:-1].astype(float)).shape == (g.n_steps,)
+
+
+def test_settling_bracket_is_ordered_and_tight_on_the_paper_preset() -> None:
+    from tecctl.control.bounds import settling_bracket
+    from tecctl.plant.params import module_params
+
+    p = module_params("paper", "SN0001")
+    b = settling_bracket(p, 25.0, 27.0, tail_s=10.0)
+    assert 0.0 < b["lower_s"] <= b["upper_s"]
+    # the cold node is driven directly on this preset: full power then dead-beat hold is optimal
+    assert b["upper_s"] - b["lower_s"] <= 0.02
+    assert b["held_error_mk"] < 10.0
+    # cooling steps are slower than heating ones (Joule heat opposes the Peltier cooling)
+    down = settling_bracket(p, 27.0, 24.0, tail_s=10.0)
+    assert down["lower_s"] > b["lower_s"]

@@ -239,3 +239,67 @@ def noise_floor(bandwidth_hz: float = 1.0, noise_k: float = 0.002, dt: float = 0
             "mean_abs_mk": 1e3 * float(np.mean(np.abs(e))),
             "stability_pp_mk": 1e3 * float(np.median(np.ptp(wins, axis=1))),
             "analytic_rms_mk": 1e3 * noise_k * math.sqrt((1 - a) / (1 + a))}
+
+
+def settling_bracket(p: PlantParams, tc0: float, r: float, dt: float = 0.01,
+                     limit_a: float = 1.5, band: float = BAND_K, tail_s: float = 30.0
+                     ) -> dict[str, float]:
+    """A certified bracket [lower, upper] on the time-optimal settling of tc0 -> r, computed on
+    the TRUE nonlinear plant (noise-free, from the settled state), no linearisation.
+
+    - ``lower_s``: the first time T_c can enter the band at all — the plant driven at the full
+      current toward r. Any admissible current reaches the band no earlier, because the cold
+      node's heating (or cooling) rate grows monotonically with the current in its direction
+      over the first fraction of a second (Peltier + Joule on the cold node; the hidden nodes
+      respond seconds later), so this is a lower bound on the settling of any controller.
+    - ``upper_s``: the settling of an admissible policy that exists — a greedy dead-beat law on the
+      true model: every 10 ms, the current within ±limit that puts T_c on r at the end of the
+      period (found by bisection on the one-period map, which is monotone in the current). It
+      saturates until r is reachable in one period, then holds T_c on r as the hidden nodes
+      drift; its settling is achievable, so the optimum is no later.
+
+    When the two coincide (they do on both presets to within a period or two) the bound is tight.
+    """
+    from tecctl.plant.threenode import make_stepper
+
+    step = make_stepper(p, dt, 1)
+    q, ta = p.q_laser, p.t_amb
+    x0 = steady_state(p, holding_current(p, tc0))
+    sign = 1.0 if r >= tc0 else -1.0
+    n = round(tail_s / dt)
+
+    tc, tm, th = x0
+    lower = math.nan
+    for k in range(n):
+        tc, tm, th = step(tc, tm, th, sign * limit_a, q, ta)
+        if sign * (tc - r) >= -band:  # reached (or, between samples, crossed) the band's edge
+            lower = (k + 1) * dt
+            break
+
+    tc, tm, th = x0
+    e = np.empty(n)
+    u_max_used = 0.0
+    for k in range(n):
+        lo, hi = -limit_a, limit_a
+        f_lo = step(tc, tm, th, lo, q, ta)[0] - r
+        f_hi = step(tc, tm, th, hi, q, ta)[0] - r
+        if f_lo >= 0:
+            u = lo
+        elif f_hi <= 0:
+            u = hi
+        else:
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if step(tc, tm, th, mid, q, ta)[0] - r > 0:
+                    hi = mid
+                else:
+                    lo = mid
+            u = 0.5 * (lo + hi)
+        u_max_used = max(u_max_used, abs(u))
+        tc, tm, th = step(tc, tm, th, u, q, ta)
+        e[k] = tc - r
+    t = (np.arange(n) + 1) * dt
+    upper = _settle_time(t, e, band)
+    return {"lower_s": float(lower), "upper_s": float(upper),
+            "held_error_mk": 1e3 * float(np.max(np.abs(e[round(upper / dt):]))) if upper < t[-1]
+            else math.nan}
