@@ -164,8 +164,8 @@ def chain(transport: str, tmp: Path) -> dict[str, dict[str, Any]]:
                    "--max-epochs", "10", "--threads", "1", "--json")
         check_fit(r, model)
         if transport == "mecom-tcp":  # the human output on a truthless log: no 'R² true' column
-            r = invoke("fit", str(sweep), "--out", str(tmp / "model-h"), "--max-epochs", "3",
-                       "--threads", "1")
+            r = invoke("fit", str(sweep), "--model", "pinn", "--out", str(tmp / "model-h"),
+                       "--max-epochs", "3", "--threads", "1")
             assert r.exit_code == 0, r.output
             header = next(ln for ln in r.stdout.splitlines() if "phys R²" in ln)
             assert "R² true" not in header, r.stdout
@@ -214,8 +214,8 @@ def test_realistic_chain_two_processes(tmp_path: Path) -> None:
         r = invoke("excite", *link, "--profile", str(tmp_path / "profile.toml"),
                    "--out", str(tmp_path / "sweep"), "--json")
         check_sweep(r, tmp_path / "sweep", 400)
-        r = invoke("fit", str(tmp_path / "sweep"), "--budget", "100%", "--out",
-                   str(tmp_path / "model"), "--json")
+        r = invoke("fit", str(tmp_path / "sweep"), "--budget", "100%", "--model", "pinn",
+                   "--out", str(tmp_path / "model"), "--json")
         check_fit(r, tmp_path / "model")
         for ctrl in ("pid", "pinn+pid"):
             log_dir = tmp_path / ctrl.replace("+", "_")

@@ -40,8 +40,8 @@ def fitted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, An
                               "--duration", "600", "--out", str(sweep), "--json"])
     assert res.exit_code == 0, res.output
     out = root / "model"
-    res = runner.invoke(app, ["fit", str(sweep), "--budget", "50%", "--out", str(out),
-                              "--max-epochs", "2", "--threads", "1", "--seed", "1", "--json"])
+    res = runner.invoke(app, ["fit", str(sweep), "--budget", "50%", "--model", "pinn", "--out",
+                              str(out), "--max-epochs", "2", "--threads", "1", "--seed", "1", "--json"])
     assert res.exit_code == 0, res.output
     return out, json.loads(res.stdout)
 
