@@ -172,7 +172,7 @@ def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str |
     plot_path: str | None = None
     cl = spec.closed_loop
     if cl is not None:
-        label = f"{cl.controller} {cl.scenario}"
+        label = f"{cl.controller} {cl.scenario}"  # surrogate+pid: resolved when run
         limits = [("settling_s", "max_settling_s", cl.max_settling_s, 1.0),
                   ("overshoot_mk", "max_overshoot_mk", cl.max_overshoot_mk, 1.0)]
         try:
@@ -197,7 +197,7 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, serial: str | 
                       ) -> tuple[dict[str, Any], str | None]:
     """Run ``cl.controller`` on ``cl.scenario`` against ``sim`` (module ``serial``) with the
     models in ``model_dir``; the scored metrics (and the written plot's path)."""
-    from tecctl.control.controllers import make_controller
+    from tecctl.control.controllers import SURROGATE_FF, make_controller
     from tecctl.control.loop import run_closed_loop
     from tecctl.control.scenarios import load_scenario
     from tecctl.surrogate.artifact import find_models
@@ -206,13 +206,19 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, serial: str | 
     from tecctl_drivers.registry import get_driver_class
 
     found = find_models(model_dir)
-    needs = {cl.controller.split("+")[0]} & {"pinn", "nn"}
+    name = cl.controller
+    if name == "surrogate+pid":  # whichever surrogate the fit made, the paper's PINN first
+        pick = next((k for k in ("pinn", *SURROGATE_FF) if k in found), None)
+        if pick is None:
+            raise ConfigError("surrogate+pid needs a surrogate model; the fit made none")
+        name = f"{pick}+pid"
+    needs = {name[:-4]} & set(SURROGATE_FF) if name.endswith("+pid") else set()
     missing = needs - set(found)
     if missing:
         raise ConfigError(f"{cl.controller} needs a {'/'.join(sorted(missing))} model; the fit "
                           "made none")
     models = {k: load_predictor(found[k]) for k in needs}
-    ctrl = make_controller(cl.controller, models)
+    ctrl = make_controller(name, models)
     scen = load_scenario(cl.scenario)
     drv = get_driver_class("sim")(limits=Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0),
                                   preset=preset or "paper", module=serial, seed=cl.seed)
@@ -221,12 +227,12 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, serial: str | 
     keep = ("settling_s", "settling_2pct_s", "overshoot_mk", "ss_error_mk", "rmse_mk",
             "stability_mk")
     metrics: dict[str, Any] = {k: float(res.metrics[k]) for k in keep if k in res.metrics}
-    metrics.update(controller=cl.controller, scenario=cl.scenario, module=serial,
+    metrics.update(controller=name, scenario=cl.scenario, module=serial,
                    preset=preset or "paper", scored_on=res.metrics.get("scored_on"))
     written = None
     if plot is not None:
         from tecctl.control.plots import plot_runs
 
-        written = str(plot_runs({cl.controller: res}, f"{scen.name} on sim {serial or preset} "
+        written = str(plot_runs({name: res}, f"{scen.name} on sim {serial or preset} "
                                 f"(acceptance)", plot))
     return metrics, written

@@ -113,7 +113,7 @@ def control(
     Metrics (see README): steady-state error, settling time (±10 mK and 2 % bands), RMSE,
     stability (peak-to-peak), overshoot, peak disturbance deviation and recovery time.
     """
-    from tecctl.control.controllers import make_controller
+    from tecctl.control.controllers import SURROGATE_FF, make_controller
     from tecctl.control.estimated import ESTIMATED_CONTROLLERS, with_estimator
     from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
     from tecctl.control.scenarios import load_scenario
@@ -129,7 +129,7 @@ def control(
         from tecctl.db import artifact_sha256, open_db, try_record
 
         record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
-        needs = {n.split("+")[0] for n in names if n in ("nn+pid", "pinn+pid")}
+        needs = {n[:-4] for n in names if n.endswith("+pid") and n[:-4] in SURROGATE_FF}
         models = load_models(model, needs) if needs else {}
         if estimator is not None or any(n in ESTIMATED_CONTROLLERS for n in names):
             models.update(load_estimator_model(model, estimator, meas_noise_mk, q_dist))

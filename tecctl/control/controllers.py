@@ -334,8 +334,10 @@ class HybridController(Controller):
         return u
 
 
-CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid", "ukf+ff+pid", "ekf+ff+pid", "autotuned-pid",
-               "mpc", "mpc-oracle")
+# surrogate variants of `tecctl fit` that can feed the hybrid controller as "<variant>+pid"
+SURROGATE_FF = ("pinn", "nn", "physfeat", "arxk", "arx", "ridge")
+CONTROLLERS = ("pid", "is-pid", "nn+pid", "pinn+pid", "arxk+pid", "ukf+ff+pid", "ekf+ff+pid",
+               "autotuned-pid", "mpc", "mpc-oracle")
 
 
 def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gains | None = None,
@@ -348,8 +350,8 @@ def make_controller(name: str, models: dict[str, Any] | None = None, gains: Gain
         return PidController(gains)
     if name == "is-pid":
         return PidController(gains, separation=True)
-    if name in ("nn+pid", "pinn+pid"):
-        key = name.split("+")[0]
+    if name.endswith("+pid") and name[:-4] in SURROGATE_FF:
+        key = name[:-4]
         if key not in models:
             raise ConfigError(f"controller {name!r} needs a {key.upper()} model (--model DIR)")
         return HybridController(SurrogateRateModel(models[key]), name, gains, dt=dt)
