@@ -66,6 +66,21 @@ def emulate(board: str, *args: str) -> tuple[subprocess.Popen[str], str]:
     return proc, proc.stdout.readline().strip()
 
 
+def bare_loop(seconds: float, rate: float) -> dict[str, Any]:
+    """The fixed-rate loop on MonotonicClock with nothing in it: the jitter floor of the host."""
+    clock = MonotonicClock()
+    period = 1.0 / rate
+    n = int(seconds * rate)
+    jit = np.empty(n)
+    t0 = clock.now() + 0.05
+    for k in range(n):
+        clock.sleep_until(t0 + k * period)
+        jit[k] = clock.now() - (t0 + k * period)
+    return {"cycles": n, "jitter_ms_p50": round(1e3 * float(np.percentile(jit, 50)), 3),
+            "jitter_ms_p99": round(1e3 * float(np.percentile(jit, 99)), 3),
+            "jitter_ms_max": round(1e3 * float(jit.max()), 3)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -78,6 +93,10 @@ def main() -> None:
 
     limits = Limits(current_a=1.0)
     results: dict[str, Any] = {}
+    # Baseline in the same run: the same clock loop doing no I/O at all. On a virtual machine
+    # whose vCPUs the hypervisor preempts, this is the floor no driver can beat.
+    results["bare-loop"] = bare_loop(args.seconds, args.rate)
+    print("bare-loop", json.dumps(results["bare-loop"]), flush=True)
     cases = {
         # MeCom: 2 reads (1000, 1020) + 1 write (50001) per cycle, each a request/reply
         "mecom-tcp": (lambda: emulate("mecom", "--tcp", "0"), MeComDriver, 3),
