@@ -118,3 +118,20 @@ def test_simloop_holds_bumpless_and_steps() -> None:
     m = step_metrics(np.arange(5.0), np.array([25.0, 26.5, 27.3, 27.05, 27.0]), 27.0, 25.0, 0.0,
                      0.1)
     assert m["settling_s"] == 3.0 and m["overshoot_k"] == pytest.approx(0.3)
+
+
+def test_scalar_fast_path_equals_the_array_path() -> None:
+    """The float-only path of PID.update (used by every 100 Hz loop) computes the same law as
+    the numpy path, with and without integral separation, through saturation."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for band in (None, 0.3):
+        a, b = PID(separation_band_k=band), PID(separation_band_k=band)
+        for k in range(3000):
+            r = 25.0 if k < 100 else 27.0
+            y = 25.0 + 2.0 * (1.0 - np.exp(-k / 300.0)) + 0.002 * rng.standard_normal()
+            ua = a.update(r, float(y), 0.01)
+            ub = b.update(np.array([r]), np.array([y]), 0.01)
+            assert isinstance(ua, float)
+            assert abs(ua - float(ub[0])) < 1e-12

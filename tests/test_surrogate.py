@@ -313,6 +313,11 @@ def test_numpy_inference_equals_torch(tmp_path: Path, dataset: Any, variant: str
     batch = s.dtdt(t=1.0, T=25.0, u=u, T_lag1=25.0, u_lag1=0.0, T_lag2=25.0, u_lag2=0.0)
     single = [s.dtdt(1.0, 25.0, float(v), 25.0, 0.0, 25.0, 0.0) for v in u]
     np.testing.assert_allclose(batch, np.ravel(single), rtol=1e-12)
+    # the control loop's float32 grid path agrees with the float64 one
+    grid = s.dtdt_grid(np.linspace(-1.5, 1.5, 33), 12.0, 26.1, 25.9, 0.3, 25.6, 0.2)
+    ref = s.dtdt(t=12.0, T=26.1, u=np.linspace(-1.5, 1.5, 33), T_lag1=25.9, u_lag1=0.3,
+                 T_lag2=25.6, u_lag2=0.2)
+    np.testing.assert_allclose(grid, ref, atol=1e-5 * scale)
 
 
 # ---- the CLI -----------------------------------------------------------------------------------

@@ -95,17 +95,33 @@ class LagHistory:
         self.u = np.zeros(self.size)
         self.pos = -1
         self.filled = 0
+        self._sum1 = self._sum2 = 0.0
+        self._pushes = 0
 
     def reset(self, temp: float, current: float) -> None:
         self.t[:] = temp
         self.u[:] = current
         self.filled = self.size
         self.pos = 0
+        self._sum1 = self._sum2 = self.k * float(current)
+        self._pushes = 0
 
     def push(self, temp: float, current: float) -> None:
-        self.pos = (self.pos + 1) % self.size
+        k, size = self.k, self.size
+        self.pos = (self.pos + 1) % size
+        # running sums of the two Δ windows (updated in O(1); recomputed now and then so float
+        # rounding cannot drift)
+        moving = float(self.u[(self.pos - k) % size])  # leaves window 1, enters window 2
+        leaving = float(self.u[(self.pos - 2 * k) % size])  # leaves window 2
         self.t[self.pos] = temp
         self.u[self.pos] = current
+        self._sum1 += float(current) - moving
+        self._sum2 += moving - leaving
+        self._pushes += 1
+        if self._pushes % 1000 == 0:
+            idx = (self.pos - np.arange(2 * k)) % size
+            self._sum1 = float(self.u[idx[:k]].sum())
+            self._sum2 = float(self.u[idx[k:]].sum())
 
     def lagged(self) -> tuple[float, float, float, float]:
         """(T(t−Δ), u(t−Δ), T(t−2Δ), u(t−2Δ)), point samples."""
@@ -119,10 +135,7 @@ class LagHistory:
         that was held over the period ending now, so [t−Δ, t) is the last k entries."""
         i1 = (self.pos - self.k) % self.size
         i2 = (self.pos - 2 * self.k) % self.size
-        idx = (self.pos - np.arange(2 * self.k)) % self.size
-        u1 = float(self.u[idx[: self.k]].mean())
-        u2 = float(self.u[idx[self.k:]].mean())
-        return float(self.t[i1]), u1, float(self.t[i2]), u2
+        return float(self.t[i1]), self._sum1 / self.k, float(self.t[i2]), self._sum2 / self.k
 
 
 RawModel = Callable[[np.ndarray], np.ndarray]
@@ -206,11 +219,12 @@ class SurrogateInverter:
         self.points = points
         self.rounds = rounds
         self.last_u = 0.0
+        self._full_grid = np.linspace(-limit_a, limit_a, points)
 
     def solve(self, target: float, f: Callable[[np.ndarray], np.ndarray]) -> float:
         lo, hi = -self.limit_a, self.limit_a
-        for _ in range(self.rounds):
-            grid = np.linspace(lo, hi, self.points)
+        for rnd in range(self.rounds):
+            grid = self._full_grid if rnd == 0 else np.linspace(lo, hi, self.points)
             r = f(grid) - target
             s = np.signbit(r)
             cross = np.flatnonzero(s[1:] != s[:-1])
@@ -227,21 +241,32 @@ class SurrogateInverter:
     @staticmethod
     def _refine(grid: np.ndarray, r: np.ndarray, j: int) -> float:
         """Root inside [grid[j], grid[j+1]] from the quadratic through three grid points (the
-        cell and its neighbour), falling back to the secant when that is ill-posed."""
+        cell and its neighbour), falling back to the secant when that is ill-posed. Closed form
+        in Python floats: this runs every control cycle."""
         lo, hi, r_lo, r_hi = float(grid[j]), float(grid[j + 1]), float(r[j]), float(r[j + 1])
         secant = lo + (hi - lo) * r_lo / (r_lo - r_hi) if r_lo != r_hi else 0.5 * (lo + hi)
         k = j - 1 if j > 0 else j + 2
         if k >= len(grid):
             return secant
-        c2, c1, c0 = np.polyfit(grid[[j, j + 1, k]], r[[j, j + 1, k]], 2)
+        xk, rk = float(grid[k]), float(r[k])
+        # Newton form through (lo, r_lo), (hi, r_hi), (xk, rk): r(x) = r_lo + d1 (x-lo) +
+        # d2 (x-lo)(x-hi); as c2 x² + c1 x + c0
+        d1 = (r_hi - r_lo) / (hi - lo)
+        d2 = ((rk - r_hi) / (xk - hi) - d1) / (xk - lo)
+        c2 = d2
+        c1 = d1 - d2 * (lo + hi)
+        c0 = r_lo - d1 * lo + d2 * lo * hi
         if abs(c2) < 1e-12:
             return secant
         disc = c1 * c1 - 4.0 * c2 * c0
         if disc < 0:
             return secant
-        roots = [(-c1 + sg * math.sqrt(disc)) / (2.0 * c2) for sg in (1.0, -1.0)]
-        inside = [x for x in roots if lo - 1e-9 <= x <= hi + 1e-9]
-        return float(min(inside, key=lambda x: abs(x - secant))) if inside else secant
+        sq = math.sqrt(disc)
+        best = secant
+        for x in ((-c1 + sq) / (2.0 * c2), (-c1 - sq) / (2.0 * c2)):
+            if lo - 1e-9 <= x <= hi + 1e-9 and (best is secant or abs(x - secant) < abs(best - secant)):
+                best = x
+        return float(best)
 
 
 class ReferenceModel:

@@ -130,6 +130,8 @@ class PID:
         """One control period: the current (A) to apply for the next ``dt`` seconds."""
         if not dt > 0:
             raise ValueError(f"dt must be positive, got {dt}")
+        if isinstance(measurement, float) and isinstance(setpoint, float | int):
+            return self._update_scalar(float(setpoint), measurement, dt)
         r, y = setpoint, measurement
         e = r - y
         p = self.kp * (self.setpoint_weight * r - y)
@@ -151,3 +153,28 @@ class PID:
         self.integrator = _out(np.clip(self.integrator + di, -self.limit_a, self.limit_a))
         self.last = {"p": _out(p), "i": i_used, "d": _out(d), "e": _out(e)}
         return _out(u)
+
+    def _update_scalar(self, r: float, y: float, dt: float) -> float:
+        """The same law as :meth:`update` in Python floats (one control loop: no numpy call
+        overhead at 100 Hz). Kept line for line with the array path; tested equal."""
+        e = r - y
+        p = self.kp * (self.setpoint_weight * r - y)
+        if self._y_prev is None:
+            d = 0.0
+        else:
+            a = self.derivative_tau_s / (self.derivative_tau_s + dt)
+            d = a * float(self.derivative) - self.kd * (1.0 - a) * (y - float(self._y_prev)) / dt
+        self.derivative = d
+        self._y_prev = y
+        i_used = float(self.integrator)
+        v = p + i_used + d
+        lim = self.limit_a
+        u = min(max(v, -lim), lim)
+        di = self.ki * e * dt
+        if math.isfinite(self.tracking_time_s):
+            di += (u - v) * (dt / self.tracking_time_s)
+        if self.separation_band_k is not None and abs(e) >= self.separation_band_k:
+            di = 0.0
+        self.integrator = min(max(i_used + di, -lim), lim)
+        self.last = {"p": p, "i": i_used, "d": d, "e": e}
+        return u

@@ -120,12 +120,13 @@ class NumpySurrogate:
         u = np.asarray(u, dtype=float)
         if not self._fast:
             return self.dtdt(t, T, u, T_lag1, u_lag1, T_lag2, u_lag2)
-        cols: dict[str, Any] = {"t": t, "T": T, "u": 0.0}
-        for k, v in (("T_lag1", T_lag1), ("u_lag1", u_lag1), ("T_lag2", T_lag2),
-                     ("u_lag2", u_lag2)):
-            if v is not None:
-                cols[k] = v
-        row = compute_features(self.features, cols, self.t_amb).reshape(-1)
+        vals = {"t": t, "T": T, "u": 0.0, "T_lag1": T_lag1, "u_lag1": u_lag1, "T_lag2": T_lag2,
+                "u_lag2": u_lag2, "uT": 0.0, "u2": 0.0, "T_minus_Ta": T - self.t_amb,
+                "dT1": None if T_lag1 is None else T - T_lag1,
+                "dT2": None if T_lag2 is None else T - T_lag2}
+        row = [vals[name] for name in self.features]
+        if any(v is None for v in row):
+            raise ValueError(f"model needs lag inputs {self.features}")
         x = self._grid_x
         if x is None or x.shape[0] != len(u):
             x = self._grid_x = np.empty((len(u), len(self.features)), dtype=np.float32)
