@@ -253,8 +253,9 @@ def load_estimator_model(model: Path | None, estimator: str | None, meas_noise_m
     if estimator is not None and estimator not in ESTIMATORS:
         raise ConfigError(f"--estimator {estimator!r}: choose one of {', '.join(ESTIMATORS)}")
     if model is None:
-        raise ConfigError("an estimator needs --model DIR (a `tecctl fit` output with its "
-                          "identified three-node model)")
+        raise ConfigError("this controller (mpc, the default, and the *+ff+pid / --estimator "
+                          "ones) needs --model DIR: a `tecctl fit` output with its identified "
+                          "three-node model; the paper's `-c pid` needs none")
     if not meas_noise_mk > 0:
         raise ConfigError("--meas-noise-mk must be > 0")
     if not q_dist >= 0:
