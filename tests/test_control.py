@@ -231,3 +231,11 @@ def test_single_pass_search_matches_a_deep_bisection_on_a_curved_model() -> None
     fast = SurrogateInverter()
     for target in np.linspace(-3.0, 8.0, 23):
         assert fast.solve(float(target), f) == pytest.approx(ref.solve(float(target), f), abs=2e-3)
+
+
+def test_control_and_tune_reject_bad_limits_in_one_line(tmp_path) -> None:
+    for args in (["control", "-c", "pid", "--tc-max", "-20", "--db", "none"],
+                 ["tune", "--out", str(tmp_path / "g.json"), "--tc-min", "90"]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2 and "invalid safety limits" in res.output
+        assert "Traceback" not in res.output

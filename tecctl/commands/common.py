@@ -70,6 +70,26 @@ def driver_options(cls: type[Any], given: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def make_limits(current_limit: float, tc_min: float, tc_max: float) -> Any:
+    """The safety limits from ``--current-limit/--tc-min/--tc-max``; bad values are a ConfigError."""
+    from tecctl_drivers.base import Limits
+
+    try:
+        return Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+    except ValueError as exc:
+        raise ConfigError(f"invalid safety limits: {exc}") from None
+
+
+def build_driver(cls: type[Any], limits: Any, *, preset: str | None, module: str | None,
+                 seed: int | None, realtime: bool, **link: Any) -> Any:
+    """The (not yet open) driver of ``--driver``: the simulator's options only when it is the
+    simulator, and whichever link options (port, address, baud, interface, channel, timeout)
+    the user set."""
+    sim = ({"preset": preset, "module": module, "seed": seed, "realtime": realtime}
+           if cls.simulated else {})
+    return cls(limits=limits, **driver_options(cls, {**sim, **link}))
+
+
 def _strict(o: Any) -> Any:
     """NaN and infinities become null: strict JSON has no literal for them (n/a metrics)."""
     if isinstance(o, float):

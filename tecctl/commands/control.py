@@ -28,9 +28,10 @@ from tecctl.commands.common import (
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
-    driver_options,
+    build_driver,
     err_console,
     error_edge,
+    make_limits,
     out_console,
     print_json,
 )
@@ -118,13 +119,12 @@ def control(
     from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
     from tecctl.control.scenarios import load_scenario
     from tecctl.log.writer import LogWriter
-    from tecctl_drivers.base import Limits
     from tecctl_drivers.registry import get_driver_class
 
     with error_edge():
         names = [c.strip() for c in compare.split(",")] if compare else [controller]
         scen = load_scenario(scenario)
-        limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+        limits = make_limits(current_limit, tc_min, tc_max)
         cls = get_driver_class(driver)
         from tecctl.db import artifact_sha256, open_db, try_record
 
@@ -142,15 +142,9 @@ def control(
             if estimator is not None:
                 ctrl = with_estimator(ctrl, estimator, models)
             label = ctrl.name  # with --estimator: NAME+ukf
-            opts = driver_options(cls, {
-                "preset": preset if cls.simulated else None,
-                "module": module if cls.simulated else None,
-                "seed": seed if cls.simulated else None,
-                "realtime": realtime if cls.simulated else None,
-                "port": port, "address": address, "baud": baud, "interface": interface,
-                "channel": channel, "timeout": timeout,
-            })
-            drv = cls(limits=limits, **opts)
+            drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
+                               realtime=realtime, port=port, address=address, baud=baud,
+                               interface=interface, channel=channel, timeout=timeout)
             writer = None
             if log is not None:
                 path = log / label.replace("+", "_") if len(names) > 1 else log

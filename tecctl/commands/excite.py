@@ -26,13 +26,14 @@ from tecctl.commands.common import (
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
-    driver_options,
+    build_driver,
     err_console,
     error_edge,
+    make_limits,
     out_console,
     print_json,
 )
-from tecctl.errors import ConfigError, LimitTrip, TecctlError
+from tecctl.errors import LimitTrip, TecctlError
 
 
 def excite(
@@ -69,27 +70,17 @@ def excite(
     from tecctl.log.writer import LogWriter
     from tecctl.profiles import load_profile
     from tecctl.sweep import run_sweep
-    from tecctl_drivers.base import Limits
     from tecctl_drivers.registry import get_driver_class
 
     with error_edge():
         if duration is not None and duration <= 0:
             raise typer.BadParameter("--duration must be positive")
-        try:
-            limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
-        except ValueError as exc:
-            raise ConfigError(f"invalid safety limits: {exc}") from None
+        limits = make_limits(current_limit, tc_min, tc_max)
         prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
         cls = get_driver_class(driver)
-        opts = driver_options(cls, {
-            "preset": preset if cls.simulated else None,
-            "module": module if cls.simulated else None,
-            "seed": prof.seed if cls.simulated else None,
-            "realtime": realtime if cls.simulated else None,
-            "port": port, "address": address, "baud": baud, "interface": interface,
-            "channel": channel, "timeout": timeout,
-        })
-        drv = cls(limits=limits, **opts)
+        drv = build_driver(cls, limits, preset=preset, module=module, seed=prof.seed,
+                           realtime=realtime, port=port, address=address, baud=baud,
+                           interface=interface, channel=channel, timeout=timeout)
         from tecctl.db import open_db, sweep_sha256, try_record
 
         record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record

@@ -22,8 +22,9 @@ from tecctl.commands.common import (
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
-    driver_options,
+    build_driver,
     error_edge,
+    make_limits,
     out_console,
     print_json,
 )
@@ -63,7 +64,6 @@ def tune(
     documented rule (AMIGO or SIMC); `tecctl control -c autotuned-pid --gains FILE` uses them."""
     from tecctl.control.autotune import METHODS, autotune
     from tecctl.errors import ConfigError
-    from tecctl_drivers.base import Limits
     from tecctl_drivers.registry import get_driver_class
 
     with error_edge():
@@ -71,20 +71,15 @@ def tune(
             raise ConfigError(f"--method {method!r}: choose one of {', '.join(METHODS)}")
         if out.exists() and not force:
             raise ConfigError(f"{out} exists; pass --force to overwrite it")
-        limits = Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
+        limits = make_limits(current_limit, tc_min, tc_max)
         cls = get_driver_class(driver)
-        opts = driver_options(cls, {
-            "preset": preset if cls.simulated else None,
-            "module": module if cls.simulated else None,
-            "seed": seed if cls.simulated else None,
-            "realtime": realtime if cls.simulated else None,
-            "port": port, "address": address, "baud": baud, "interface": interface,
-            "channel": channel, "timeout": timeout,
-        })
+        drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
+                           realtime=realtime, port=port, address=address, baud=baud,
+                           interface=interface, channel=channel, timeout=timeout)
         test_opts: dict[str, float] = {"preroll_s": preroll}
         if method == "relay":
             test_opts.update(relay_a=relay_a, hysteresis_k=1e-3 * hysteresis_mk)
-        with cls(limits=limits, **opts) as drv:
+        with drv:
             res = autotune(drv, method, rule, setpoint, **test_opts)
             res.test["device"] = drv.describe()
         res.test["module"] = module
