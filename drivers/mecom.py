@@ -41,6 +41,7 @@ from tecctl.errors import (
     DriverTimeout,
 )
 from tecctl_drivers.base import Driver, Limits, Sample
+from tecctl_drivers.serial_link import open_serial
 
 log = logging.getLogger(__name__)
 
@@ -232,18 +233,7 @@ class MeComDriver(Driver):
 
     # -- transport ---------------------------------------------------------------------------
     def _open_device(self) -> None:
-        try:
-            import serial
-        except ImportError as exc:  # pragma: no cover - pyserial is a dependency
-            raise DriverNotAvailable(f"pyserial is not installed: {exc}") from exc
-        try:
-            self._ser = serial.serial_for_url(self.port, baudrate=self.baud, bytesize=8,
-                                              parity="N", stopbits=1,
-                                              timeout=min(self.timeout, 0.05),
-                                              write_timeout=max(self.timeout, 1.0))
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise DriverNotAvailable(f"cannot open MeCom port {self.port}: {exc}") from None
-        _no_delay(self._ser)
+        self._ser = open_serial(self.port, self.baud, self.timeout, "MeCom port")
         self._rx.clear()
         self._link_lost = None
         try:
@@ -390,15 +380,3 @@ class MeComDriver(Driver):
                 "baud": self.baud, "identification": self.identification,
                 "timeout_s": self.timeout, "retries": self.retries, **self.stats}
 
-
-def _no_delay(ser: Any) -> None:
-    """Turn Nagle off on a ``socket://`` port: pyserial leaves it on, and a command followed by a
-    query would then wait for the peer's delayed ACK (~40 ms) on every cycle."""
-    sock = getattr(ser, "_socket", None)
-    if sock is not None:
-        import socket
-
-        try:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except OSError as exc:  # not a TCP socket
-            log.debug("TCP_NODELAY: %s", exc)
