@@ -143,11 +143,9 @@ class Artifact:
         return list(self.meta["features"])
 
 
-def load_model(path: str | Path, expect_features: list[str] | None = None) -> Artifact:
-    """Read and validate a model directory; any mismatch is a one-line :class:`ConfigError`."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
-
+def read_meta(path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The model directory and its validated ``meta.json`` (format and version checked), shared
+    by every model kind; any problem is a one-line :class:`ConfigError`."""
     p = Path(path)
     if p.is_file() and p.name in (META, WEIGHTS):
         p = p.parent
@@ -163,6 +161,27 @@ def load_model(path: str | Path, expect_features: list[str] | None = None) -> Ar
     if not _compatible(str(meta.get("tecctl_version", ""))):
         raise ConfigError(f"{p}: model written by tecctl {meta.get('tecctl_version')}, this is "
                           f"{__version__}; refit it with `tecctl fit`")
+    return p, meta
+
+
+def read_weights(p: Path, meta: dict[str, Any]) -> dict[str, Any]:
+    """The safetensors arrays of model directory ``p`` (numpy reader: never unpickles), checked
+    against the checksum in its meta."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    raw = (p / WEIGHTS).read_bytes()
+    if meta.get("weights_sha256") and hashlib.sha256(raw).hexdigest() != meta["weights_sha256"]:
+        raise ConfigError(f"{p / WEIGHTS}: weights do not match the checksum in {META}")
+    try:
+        return dict(load_file(str(p / WEIGHTS)))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ConfigError(f"{p / WEIGHTS}: unreadable safetensors ({exc})") from None
+
+
+def load_model(path: str | Path, expect_features: list[str] | None = None) -> Artifact:
+    """Read and validate a model directory; any mismatch is a one-line :class:`ConfigError`."""
+    p, meta = read_meta(path)
     variant = meta.get("variant")
     if variant not in VARIANTS:
         raise ConfigError(f"{p}: unknown model variant {variant!r}")
@@ -176,13 +195,7 @@ def load_model(path: str | Path, expect_features: list[str] | None = None) -> Ar
     if (variant == "pinn") != (meta.get("physics") is not None):
         raise ConfigError(f"{p}: a {variant} model {'needs' if variant == 'pinn' else 'has no'} "
                           "one-node physics parameters")
-    raw = (p / WEIGHTS).read_bytes()
-    if meta.get("weights_sha256") and hashlib.sha256(raw).hexdigest() != meta["weights_sha256"]:
-        raise ConfigError(f"{p / WEIGHTS}: weights do not match the checksum in {META}")
-    try:
-        arrays = load_file(str(p / WEIGHTS))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise ConfigError(f"{p / WEIGHTS}: unreadable safetensors ({exc})") from None
+    arrays = read_weights(p, meta)
     if set(arrays) != set(WEIGHT_KEYS):
         raise ConfigError(f"{p / WEIGHTS}: unexpected tensors {sorted(arrays)}")
     if arrays["inp.weight"].shape != (128, len(feats)):

@@ -47,7 +47,15 @@ import numpy as np
 from tecctl import __version__
 from tecctl.errors import ConfigError
 from tecctl.plant.onenode import calibrate_onenode, onenode_dtdt
-from tecctl.surrogate.artifact import FORMAT, META, WEIGHTS, _compatible, _json_default, prepare_out
+from tecctl.surrogate.artifact import (
+    FORMAT,
+    META,
+    WEIGHTS,
+    _json_default,
+    prepare_out,
+    read_meta,
+    read_weights,
+)
 from tecctl.surrogate.features import (
     COLUMNS,
     DECIMATE,
@@ -383,23 +391,7 @@ def save_efficient(result: EfficientFitResult, out: str | Path, force: bool = Fa
 
 def load_efficient(path: str | Path) -> EfficientModel:
     """Read an ``arx`` / ``ridge`` / ``arxk`` model directory (safetensors numpy reader + JSON)."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load_file
-
-    p = Path(path)
-    if p.is_file() and p.name in (META, WEIGHTS):
-        p = p.parent
-    if not (p / META).is_file() or not (p / WEIGHTS).is_file():
-        raise ConfigError(f"{p}: not a tecctl model (needs {META} and {WEIGHTS})")
-    try:
-        meta = json.loads((p / META).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p / META}: malformed JSON ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise ConfigError(f"{p}: unknown model format (this tecctl reads {FORMAT})")
-    if not _compatible(str(meta.get("tecctl_version", ""))):
-        raise ConfigError(f"{p}: model written by tecctl {meta.get('tecctl_version')}, this is "
-                          f"{__version__}; refit it with `tecctl fit`")
+    p, meta = read_meta(path)
     variant = meta.get("variant")
     if variant not in EFFICIENT_VARIANTS:
         raise ConfigError(f"{p}: not an efficient model (variant {variant!r})")
@@ -407,13 +399,7 @@ def load_efficient(path: str | Path) -> EfficientModel:
     if base.get("regressors") != BASE_FEATURES[variant]:
         raise ConfigError(f"{p}: regressors {base.get('regressors')} are not what this tecctl "
                           f"computes for a {variant} model; refit it")
-    raw = (p / WEIGHTS).read_bytes()
-    if meta.get("weights_sha256") and hashlib.sha256(raw).hexdigest() != meta["weights_sha256"]:
-        raise ConfigError(f"{p / WEIGHTS}: weights do not match the checksum in {META}")
-    try:
-        arrays = load_file(str(p / WEIGHTS))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise ConfigError(f"{p / WEIGHTS}: unreadable safetensors ({exc})") from None
+    arrays = read_weights(p, meta)
     want = {"base.coef"} | ({"kernel.centers", "kernel.alpha"} if variant == "arxk" else set())
     if set(arrays) != want or arrays["base.coef"].shape != (len(BASE_FEATURES[variant]),):
         raise ConfigError(f"{p / WEIGHTS}: unexpected tensors {sorted(arrays)}")
