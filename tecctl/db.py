@@ -36,6 +36,7 @@ from typing import Any, TypeVar
 
 from tecctl import __version__
 from tecctl.errors import ConfigError, DatabaseError
+from tecctl.jsonable import json_default
 
 DEFAULT_DB = "tecctl.db"
 KINDS = ("excite", "fit", "control")
@@ -361,20 +362,7 @@ def _abs(p: str | Path | None) -> str | None:
 
 
 def _dumps(d: Any) -> str:
-    return json.dumps(d, sort_keys=True, default=_default, allow_nan=True)
-
-
-def _default(o: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    return str(o)
+    return json.dumps(d, sort_keys=True, default=json_default, allow_nan=True)
 
 
 def row_dict(r: sqlite3.Row) -> dict[str, Any]:

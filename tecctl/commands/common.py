@@ -14,6 +14,7 @@ import typer
 from rich.console import Console
 
 from tecctl.errors import ConfigError, TecctlError
+from tecctl.jsonable import json_default
 
 err_console = Console(stderr=True)
 out_console = Console()
@@ -102,23 +103,10 @@ def _strict(o: Any) -> Any:
 
 
 def print_json(data: Any) -> None:
-    text = json.dumps(_strict(json.loads(json.dumps(data, default=_json_default))), indent=2,
+    text = json.dumps(_strict(json.loads(json.dumps(data, default=json_default))), indent=2,
                       allow_nan=False)
     sys.stdout.write(text + "\n")
     sys.stdout.flush()
-
-
-def _json_default(o: Any) -> Any:
-    try:
-        import numpy as np
-
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    return str(o)
 
 
 def lazy(module: str, attr: str) -> Callable[..., Any]:
