@@ -1,11 +1,9 @@
-"""ASCII (Arroyo-style) driver: scripted (command, reply) protocol tests over a ``ascript://``
+"""ASCII (Arroyo-style) driver: scripted (command, reply) protocol tests over a ``script://``
 pyserial URL handler, the table as data, resynchronisation after lost replies, the driver against
 the emulator on an injected clock, and hypothesis fuzzing of the reply parsers."""
 
 from __future__ import annotations
 
-import sys
-import types
 from collections.abc import Iterator
 from typing import Any
 
@@ -13,6 +11,7 @@ import pytest
 import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scripted_port import PEERS, Script, script_urls
 
 from tecctl.clock import VirtualClock
 from tecctl.errors import ConfigError, DeviceError, DriverTimeout
@@ -22,72 +21,12 @@ from tecctl_drivers.emulators.ascii_emu import ArroyoBoard
 from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
 
 IDN = b"Arroyo Instruments,5305 TECSource,SN1,1.0\r\n"
-PEERS: dict[str, Any] = {}
-
-
-class Script:
-    def __init__(self, pairs: list[tuple[bytes, bytes | None]]) -> None:
-        self.pairs, self.used, self.mismatch = list(pairs), 0, None
-
-    def on_write(self, data: bytes, rx: bytearray) -> None:
-        want, reply = self.pairs[self.used] if self.used < len(self.pairs) else (None, None)
-        if data != want:
-            self.mismatch = f"command {self.used}: sent {data!r}, script expects {want!r}"
-            raise AssertionError(self.mismatch)
-        self.used += 1
-        if reply:
-            rx += reply
-
-    def assert_done(self) -> None:
-        assert self.mismatch is None, self.mismatch
-        assert self.used == len(self.pairs), f"{len(self.pairs) - self.used} pairs left unused"
-
-
-class ScriptSerial(serial.SerialBase):  # type: ignore[misc]
-    def open(self) -> None:
-        self.peer = PEERS[self.portstr.split("://", 1)[1]]
-        self._rx = bytearray()
-        self.is_open = True
-
-    def _reconfigure_port(self, *args: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        self.is_open = False
-
-    @property
-    def in_waiting(self) -> int:
-        return len(self._rx)
-
-    def read(self, size: int = 1) -> bytes:
-        data = bytes(self._rx[:size])
-        del self._rx[:size]
-        return data
-
-    def write(self, data: bytes) -> int:
-        if isinstance(self.peer, Script):
-            self.peer.on_write(bytes(data), self._rx)
-        else:
-            for out in self.peer.feed(bytes(data)):
-                self._rx += out.data
-        return len(data)
-
-    def reset_input_buffer(self) -> None:
-        self._rx.clear()
-
-    def reset_output_buffer(self) -> None:
-        pass
 
 
 @pytest.fixture(autouse=True, scope="module")
 def _handler() -> Iterator[None]:
-    pkg = types.ModuleType("tecctl_test_ascii_urls")
-    mod = types.ModuleType("tecctl_test_ascii_urls.protocol_ascript")
-    mod.Serial = ScriptSerial  # type: ignore[attr-defined]
-    sys.modules[pkg.__name__], sys.modules[mod.__name__] = pkg, mod
-    serial.protocol_handler_packages.append(pkg.__name__)
-    yield
-    serial.protocol_handler_packages.remove(pkg.__name__)
+    with script_urls():
+        yield
 
 
 OPEN = [(b"*IDN?\n", IDN), (b"*CLS\n", None), (b"TEC:OUT 0\n", None), (b"TEC:MODE:ITE\n", None),
@@ -98,7 +37,7 @@ OPEN = [(b"*IDN?\n", IDN), (b"*CLS\n", None), (b"TEC:OUT 0\n", None), (b"TEC:MOD
 def scripted(name: str, pairs: list[tuple[bytes, bytes | None]], **kw: Any) -> tuple[Script, Any]:
     s = Script(pairs)
     PEERS[name] = s
-    return s, ascii_drv.AsciiDriver(port=f"ascript://{name}", timeout=0.05,
+    return s, ascii_drv.AsciiDriver(port=f"script://{name}", timeout=0.05,
                                     limits=Limits(current_a=1.5), **kw)
 
 
@@ -183,7 +122,7 @@ def test_driver_against_emulator_on_injected_clock() -> None:
     clock = VirtualClock()
     board = PlantBoard(module="SN0002", clock=clock, noise=False)
     PEERS["emu"] = ArroyoBoard(board)
-    d = ascii_drv.AsciiDriver(port="ascript://emu", clock=clock, limits=Limits(current_a=1.0))
+    d = ascii_drv.AsciiDriver(port="script://emu", clock=clock, limits=Limits(current_a=1.0))
     with d:
         d.enable_output()
         t0 = d.read().tc
@@ -221,8 +160,8 @@ def test_fuzz_number_parser(text: str) -> None:
 @given(st.binary(max_size=80))
 def test_fuzz_reply_lines_never_crash_the_driver(data: bytes) -> None:
     PEERS["fuzz"] = Script([(b"TEC:T?\n", data)])
-    d = ascii_drv.AsciiDriver(port="ascript://fuzz", timeout=0.001, retries=0)
-    d._ser = serial.serial_for_url("ascript://fuzz")
+    d = ascii_drv.AsciiDriver(port="script://fuzz", timeout=0.001, retries=0)
+    d._ser = serial.serial_for_url("script://fuzz")
     try:
         v = d._query("TEC:T?", ascii_drv.parse_number)
     except (ascii_drv.ReplyError, DriverTimeout):

@@ -5,8 +5,6 @@ against the emulator with an injected clock, and hypothesis fuzzing of the reply
 from __future__ import annotations
 
 import binascii
-import sys
-import types
 from collections.abc import Iterator
 from typing import Any
 
@@ -14,6 +12,7 @@ import pytest
 import serial
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scripted_port import PEERS, Script, script_urls
 
 from tecctl.clock import VirtualClock
 from tecctl.errors import DeviceError, DriverInitError, DriverOperationError, DriverTimeout
@@ -142,81 +141,10 @@ def test_emulator_ignores_bad_crc_other_address_and_broadcast(emu: MeComBoard) -
 
 
 # -- scripted protocol tests ------------------------------------------------------------------
-class Script:
-    """(command, reply) pairs; a reply of None is a lost reply."""
-
-    def __init__(self, pairs: list[tuple[bytes, bytes | None]]) -> None:
-        self.pairs = list(pairs)
-        self.used = 0
-        self.mismatch: str | None = None
-
-    def on_write(self, data: bytes, rx: bytearray) -> None:
-        if self.used >= len(self.pairs):
-            self.mismatch = f"unexpected extra command {data!r}"
-            raise AssertionError(self.mismatch)
-        want, reply = self.pairs[self.used]
-        if data != want:
-            self.mismatch = f"command {self.used}: sent {data!r}, script expects {want!r}"
-            raise AssertionError(self.mismatch)
-        self.used += 1
-        if reply is not None:
-            rx += reply
-
-    def assert_done(self) -> None:
-        assert self.mismatch is None, self.mismatch
-        assert self.used == len(self.pairs), f"{len(self.pairs) - self.used} pairs left unused"
-
-
-SCRIPTS: dict[str, Any] = {}
-
-
-class ScriptSerial(serial.SerialBase):  # type: ignore[misc]
-    """``script://NAME``: writes go to ``SCRIPTS[NAME]`` (a Script, or an emulator with feed())."""
-
-    def open(self) -> None:
-        self.peer = SCRIPTS[self.portstr.split("://", 1)[1]]
-        self._rx = bytearray()
-        self.is_open = True
-
-    def _reconfigure_port(self, *args: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        self.is_open = False
-
-    @property
-    def in_waiting(self) -> int:
-        return len(self._rx)
-
-    def read(self, size: int = 1) -> bytes:
-        data = bytes(self._rx[:size])
-        del self._rx[:size]
-        return data
-
-    def write(self, data: bytes) -> int:
-        if isinstance(self.peer, Script):
-            self.peer.on_write(bytes(data), self._rx)
-        else:
-            for out in self.peer.feed(bytes(data)):
-                self._rx += out.data
-        return len(data)
-
-    def reset_input_buffer(self) -> None:
-        self._rx.clear()
-
-    def reset_output_buffer(self) -> None:
-        pass
-
-
 @pytest.fixture(autouse=True, scope="module")
 def _script_handler() -> Iterator[None]:
-    pkg = types.ModuleType("tecctl_test_mecom_urls")
-    mod = types.ModuleType("tecctl_test_mecom_urls.protocol_script")
-    mod.Serial = ScriptSerial  # type: ignore[attr-defined]
-    sys.modules[pkg.__name__], sys.modules[mod.__name__] = pkg, mod
-    serial.protocol_handler_packages.append(pkg.__name__)
-    yield
-    serial.protocol_handler_packages.remove(pkg.__name__)
+    with script_urls():
+        yield
 
 
 def ident(seq: int) -> bytes:
@@ -237,7 +165,7 @@ def open_script(seq: int = 0x15AA) -> list[tuple[bytes, bytes | None]]:
 
 def scripted(name: str, pairs: list[tuple[bytes, bytes | None]], **kw: Any) -> tuple[Script, Any]:
     s = Script(pairs)
-    SCRIPTS[name] = s
+    PEERS[name] = s
     d = mecom.MeComDriver(port=f"script://{name}", sequence_start=0x15AA, timeout=0.05,
                           limits=Limits(current_a=1.5), **kw)
     return s, d
@@ -339,7 +267,7 @@ def test_missing_port_and_unopenable_port() -> None:
 def test_driver_against_emulator_positive_current_heats() -> None:
     clock = VirtualClock()
     board = PlantBoard(module="SN0001", clock=clock, noise=False)
-    SCRIPTS["emu"] = MeComBoard(board)
+    PEERS["emu"] = MeComBoard(board)
     d = mecom.MeComDriver(port="script://emu", clock=clock, limits=Limits(current_a=1.0))
     with d:
         assert board.limit_a == pytest.approx(1.0)
@@ -367,7 +295,7 @@ def test_link_lost_mid_run_is_an_operation_error_and_close_still_releases() -> N
                 raise serial.SerialException("socket disconnected")
             return outs
 
-    SCRIPTS["drop"] = Dropping()
+    PEERS["drop"] = Dropping()
     d = mecom.MeComDriver(port="script://drop", clock=clock)
     d.open()
     d.enable_output()
