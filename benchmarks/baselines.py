@@ -9,7 +9,8 @@ entry. Every run is cached in ``OUT/runs/*.json`` as it finishes, so an interrup
 keeps what it measured and ``--report-only`` rebuilds the report from the cache.
 
 Rows per preset and scenario: ``pid`` (paper gains), ``autotuned-pid`` (relay test + AMIGO on
-SN0001), ``mpc`` (grey-box model of SN0001), ``mpc-oracle`` (true parameters, bounds study only),
+SN0001), ``mpc`` (grey-box model of SN0001), ``mpc-fixed-q`` (the same with a fixed estimator
+noise, the ablation of the adaptive filter), ``mpc-oracle`` (true parameters, bounds study only),
 ``pinn+pid``, ``ukf+ff+pid``; the time-optimal bound and the noise floor. Robustness: the same
 SN0001 gains/models run on SN0002 (±10 % spread), and the step with a 1 K ambient drift.
 """
@@ -35,8 +36,11 @@ from tecctl_drivers.sim import SimDriver
 
 PRESETS = ("paper", "butterfly")
 SCENARIOS = ("step", "tracking", "disturbance")
-CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-oracle", "pinn+pid", "ukf+ff+pid")
-ROBUST = ("autotuned-pid", "mpc")
+CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-fixed-q", "mpc-oracle", "pinn+pid",
+               "ukf+ff+pid")
+ROBUST = ("autotuned-pid", "mpc", "mpc-fixed-q")
+# ablation: the same MPC with the estimators' default fixed process noise (no adaptation)
+FIXED_Q = {"q_dist_w": 3e-3, "q_boost": 1.0}
 BEST = "mpc"
 FIT_ON, RUN_ON = "SN0001", "SN0002"
 
@@ -84,7 +88,11 @@ def run_all(args: argparse.Namespace) -> None:
                 models["oracle"] = module_params(preset, module)
             else:
                 models["oracle"] = module_params(preset, FIT_ON)
-            ctrl = make_controller(name, models)
+            if name == "mpc-fixed-q":
+                ctrl = make_controller("mpc", {**models, "estimator_options": FIXED_Q})
+                ctrl.name = name
+            else:
+                ctrl = make_controller(name, models)
             t0 = time.perf_counter()
             with SimDriver(preset=preset, module=module, seed=0) as drv:
                 res = run_closed_loop(drv, ctrl, scen)
@@ -94,16 +102,16 @@ def run_all(args: argparse.Namespace) -> None:
                                         **clean({**res.metrics, **res.timing()})}, indent=1))
             print(f"{key}: {res.metrics.get('settling_s', float('nan')):.2f} s, "
                   f"rmse {res.metrics['rmse_mk']:.1f}, wall {wall:.1f}", flush=True)
-            if scen.name == "step" and module == FIT_ON:
-                tc = res.tc_true if res.tc_true is not None else res.tc_meas
-                np.savez(runs / f"{key}.npz", t=res.t, tc=tc, u=res.current,
-                         r=res.setpoint)
+            tc = res.tc_true if res.tc_true is not None else res.tc_meas
+            np.savez(runs / f"{key}.npz", t=res.t, tc=tc, u=res.current, r=res.setpoint)
         bpath = runs / f"{preset}__bounds.json"
-        if not bpath.is_file():
-            bpath.write_text(json.dumps(compute_bounds(preset), indent=1))
+        have = json.loads(bpath.read_text()) if bpath.is_file() else {}
+        bpath.write_text(json.dumps(compute_bounds(preset, have), indent=1))
 
 
-def compute_bounds(preset: str) -> dict[str, Any]:
+def compute_bounds(preset: str, have: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The bounds of one preset; the LP estimates (minutes) are kept from ``have`` when there,
+    the certified brackets and the rest (seconds) are always recomputed."""
     from tecctl.control.bounds import (
         disturbance_bound,
         min_settling_time,
@@ -111,24 +119,47 @@ def compute_bounds(preset: str) -> dict[str, Any]:
         settling_bracket,
     )
 
+    have = have or {}
     p = module_params(preset, FIT_ON)
     out: dict[str, Any] = {}
-    st = min_settling_time(p, 25.0, 27.0)
-    out["step"] = {k: st[k] for k in ("settling_s", "settling_nonlinear_s", "max_violation_mk")}
-    tr = load_scenario("tracking").setpoints
-    changes = [min_settling_time(p, a[1], b[1]) for a, b in itertools.pairwise(tr)]
-    out["tracking"] = {"settling_each_s": [c["settling_s"] for c in changes],
-                       "settling_mean_s": float(np.mean([c["settling_s"] for c in changes])),
-                       "settling_nonlinear_each_s": [c["settling_nonlinear_s"] for c in changes]}
-    out["step"]["bracket"] = settling_bracket(p, 25.0, 27.0)
-    brackets = [settling_bracket(p, a[1], b[1]) for a, b in itertools.pairwise(tr)]
-    out["tracking"]["bracket"] = {
+    tr = load_scenario("tracking")
+    if "settling_s" in have.get("step", {}):
+        out["step"] = {k: have["step"][k] for k in ("settling_s", "settling_nonlinear_s",
+                                                    "max_violation_mk")}
+    else:
+        st = min_settling_time(p, 25.0, 27.0)
+        out["step"] = {k: st[k] for k in ("settling_s", "settling_nonlinear_s", "max_violation_mk")}
+    if "settling_mean_s" in have.get("tracking", {}):
+        out["tracking"] = {k: v for k, v in have["tracking"].items() if k != "bracket"}
+    else:
+        changes = [min_settling_time(p, a[1], b[1]) for a, b in itertools.pairwise(tr.setpoints)]
+        out["tracking"] = {"settling_each_s": [c["settling_s"] for c in changes],
+                           "settling_mean_s": float(np.mean([c["settling_s"] for c in changes])),
+                           "settling_nonlinear_each_s": [c["settling_nonlinear_s"]
+                                                         for c in changes]}
+    step = load_scenario("step")
+    out["step"]["bracket"] = with_rmse(settling_bracket(p, 25.0, 27.0), step.duration)
+    brackets = [settling_bracket(p, a[1], b[1]) for a, b in itertools.pairwise(tr.setpoints)]
+    out["tracking"]["bracket"] = with_rmse({
         "lower_s": float(np.mean([x["lower_s"] for x in brackets])),
         "upper_s": float(np.mean([x["upper_s"] for x in brackets])),
-        "each": brackets}
+        "sq_err_lower": float(sum(x["sq_err_lower"] for x in brackets)),
+        "sq_err_upper": float(sum(x["sq_err_upper"] for x in brackets)),
+        "each": brackets}, tr.duration)
     out["disturbance"] = disturbance_bound(p, 25.0, 0.4, 1.0)
+    # the robustness runs are measured against the bounds of the module they ran on
+    q = module_params(preset, RUN_ON)
+    out[f"step@{RUN_ON}"] = {"bracket": with_rmse(settling_bracket(q, 25.0, 27.0), step.duration)}
+    out[f"disturbance@{RUN_ON}"] = disturbance_bound(q, 25.0, 0.4, 1.0)
     out["noise_floor"] = [noise_floor(f) for f in (0.5, 1.0, 2.0)]
     return out
+
+
+def with_rmse(bracket: dict[str, Any], duration_s: float) -> dict[str, Any]:
+    """Add the RMSE bracket (mK) of a run of ``duration_s`` to a settling bracket."""
+    return {**bracket,
+            "rmse_lower_mk": 1e3 * math.sqrt(bracket["sq_err_lower"] / duration_s),
+            "rmse_upper_mk": 1e3 * math.sqrt(bracket["sq_err_upper"] / duration_s)}
 
 
 # -- report -------------------------------------------------------------------------------------
@@ -193,9 +224,10 @@ def write_report(out: Path) -> None:
                              f"| {f(bb.get('peak_dev_mk'), 1)} | {f(bb.get('recovery_s'))} | — |")
                 else:
                     br = bb.get("bracket", {})
-                    L.append(f"| **time-optimal settling, certified bracket** (true nonlinear "
-                             f"plant) | {f(br.get('lower_s'))} – {f(br.get('upper_s'))} | — | — "
-                             "| — | — | — | — | — |")
+                    L.append(f"| **bound, certified bracket** (true nonlinear plant) | "
+                             f"{f(br.get('lower_s'))} – {f(br.get('upper_s'))} | "
+                             f"{f(br.get('rmse_lower_mk'), 1)} – {f(br.get('rmse_upper_mk'), 1)} "
+                             "| — | — | — | — | — | — |")
                     L.append(f"| time-optimal estimate (LP, linearised) | {f(bb.get(sk))} | — | — "
                              "| — | — | — | — | — |")
         if "noise_floor" in b:
@@ -210,7 +242,13 @@ def write_report(out: Path) -> None:
                      "the setpoint); the upper end is the settling of an admissible policy on the "
                      "true plant (a greedy dead-beat law at 10 ms). The optimum lies between; where "
                      "the two coincide the bound is exact. Goals below are checked against the "
-                     "upper end (the optimum is no later) and, to be strict, the lower end.")
+                     "upper end (the optimum is no later) and, to be strict, the lower end. The "
+                     "RMSE bracket comes from the same two trajectories: until the full-current "
+                     "trajectory reaches the band no admissible current has T_c nearer the "
+                     "setpoint, so its error energy over the run's duration is a lower bound on "
+                     "any controller's RMSE (computed from an exactly settled start; a run whose "
+                     "sensor-noise offset at the step happens to point toward the target can come "
+                     "in ~0.01 % under it); the upper end is the dead-beat law's RMSE.")
         if "step" in b:
             L.append(f"\nStep bound: LP solution {f(b['step']['settling_s'])} s; its re-simulation "
                      f"on the nonlinear plant settles at {f(b['step']['settling_nonlinear_s'])} s "
@@ -220,8 +258,8 @@ def write_report(out: Path) -> None:
         L.append(f"Gains/models of {FIT_ON} run on {RUN_ON} (±10 % spread), and the step with the "
                  "ambient drifting +1 K over the run.\n")
         L.append("| case | controller | settling (s) | RMSE (mK) | stability p-p (mK) | SS err (mK) "
-                 "| peak dev (mK) |")
-        L.append("|---|---|---|---|---|---|---|")
+                 "| overshoot (mK) | peak dev (mK) |")
+        L.append("|---|---|---|---|---|---|---|---|")
         for sc, mod in (("step", RUN_ON), ("disturbance", RUN_ON), ("step+ambient", FIT_ON)):
             for c in ROBUST:
                 r = runs.get((preset, sc, mod, c))
@@ -229,77 +267,139 @@ def write_report(out: Path) -> None:
                     continue
                 L.append(f"| {sc} on {mod} | {c} | {f(r.get('settling_s'))} | {f(r['rmse_mk'], 1)} "
                          f"| {f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
-                         f"{f(r.get('peak_dev_mk'), 1)} |")
+                         f"{f(r.get('overshoot_mk'), 1)} | {f(r.get('peak_dev_mk'), 1)} |")
+            if sc == "step" and mod == RUN_ON:
+                br = (b.get(f"step@{RUN_ON}") or {}).get("bracket", {})
+                if br:
+                    L.append(f"| {sc} on {mod} | **bound, certified bracket** | "
+                             f"{f(br.get('lower_s'))} – {f(br.get('upper_s'))} | "
+                             f"{f(br.get('rmse_lower_mk'), 1)} – {f(br.get('rmse_upper_mk'), 1)} "
+                             "| — | — | — | — |")
+            if sc == "disturbance" and mod == RUN_ON:
+                bd = b.get(f"disturbance@{RUN_ON}") or {}
+                if bd:
+                    L.append(f"| {sc} on {mod} | **bound** | — | — | — | — | — | "
+                             f"{f(bd.get('peak_dev_mk'), 1)} |")
         L.append("\n### Goals for the best controller\n")
         L.append(goals(preset, runs, b))
-    L.append("\nFigures: `baselines_step.png` (step on both presets: pid, autotuned-pid, mpc).\n")
+    L.append("\nFigures (both presets side by side, true T_c or its error above the current): "
+             + ", ".join(f"`baselines_{k}.png` ({v[0]} on {v[1]}: {', '.join(v[2])})"
+                         for k, v in FIGURES.items()) + ".\n")
     (out / "baselines.md").write_text("\n".join(L) + "\n")
 
 
 def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> str:
-    rows = ["| goal | value | target | met |", "|---|---|---|---|"]
+    """The goal table of one preset. "bound-limited best" is the ratio the physical bound alone
+    gives (the certified lower settling / RMSE, the disturbance bound) over the same baseline:
+    where it already misses the target, no controller can meet the goal on this plant."""
+    rows = ["| goal | value | target | bound-limited best | met |", "|---|---|---|---|---|"]
 
     def g(sc: str, c: str, k: str, mod: str = FIT_ON) -> Any:
         return (runs.get((preset, sc, mod, c)) or {}).get(k)
 
-    def add(name: str, val: float, target: float, ok: bool) -> None:
-        rows.append(f"| {name} | {f(val)} | {f(target)} | {'yes' if ok else 'NO'} |")
+    def add(name: str, val: float, target: float, possible: float | None = None,
+            undecided: bool = False) -> None:
+        ok = val <= target
+        if ok:
+            verdict = "yes"
+        elif undecided:
+            verdict = ("undecided: the bracket is not tight here (the optimum lies between its "
+                       "ends; against the upper end the goal is met)")
+        elif possible is not None and possible > target:
+            verdict = "NO: physically impossible (the bound alone is " + f(possible) + ")"
+        else:
+            verdict = "NO"
+        rows.append(f"| {name} | {f(val)} | {f(target)} | "
+                    f"{f(possible) if possible is not None else '—'} | {verdict} |")
 
-    for sc in ("step", "tracking"):
-        sk = "settling_mean_s" if sc == "tracking" else "settling_s"
-        best, at = g(sc, BEST, sk), g(sc, "autotuned-pid", sk)
-        br = (b.get(sc) or {}).get("bracket")
-        if best is not None and br:
-            r_up, r_lo = ratio(best, br["upper_s"]), ratio(best, br["lower_s"])
-            add(f"{sc}: settling / optimal (vs bracket upper end)", r_up, 1.5, r_up <= 1.5)
-            add(f"{sc}: settling / optimal (vs bracket lower end, strict)", r_lo, 1.5, r_lo <= 1.5)
-        if best is not None and at:
-            add(f"{sc}: settling / autotuned", ratio(best, at), 0.5, ratio(best, at) <= 0.5)
-    r = ratio(g("tracking", BEST, "rmse_mk"), g("tracking", "autotuned-pid", "rmse_mk"))
-    add("tracking RMSE / autotuned", r, 0.5, r <= 0.5)
-    r = ratio(g("disturbance", BEST, "peak_dev_mk"), g("disturbance", "autotuned-pid", "peak_dev_mk"))
-    add("disturbance peak / autotuned", r, 0.3, r <= 0.3)
     nf = {round(x["bandwidth_hz"], 1): x for x in b.get("noise_floor", [])}.get(1.0)
-    if nf:
-        for sc in SCENARIOS:
-            r = ratio(g(sc, BEST, "stability_mk"), nf["stability_pp_mk"])
-            add(f"{sc}: stability / noise floor (1 Hz)", r, 1.5, r <= 1.5)
+    cases = [("step", FIT_ON, "step"), ("tracking", FIT_ON, "tracking"),
+             ("step", RUN_ON, f"step@{RUN_ON}"), ("step+ambient", FIT_ON, "step")]
+    for sc, mod, bkey in cases:
+        label = sc if mod == FIT_ON and sc != "step+ambient" else f"robust {sc} on {mod}"
+        sk = "settling_mean_s" if sc == "tracking" else "settling_s"
+        best, at = g(sc, BEST, sk, mod), g(sc, "autotuned-pid", sk, mod)
+        br = (b.get(bkey) or {}).get("bracket")
+        if best is None:
+            continue
+        if br:
+            r_up = ratio(best, br["upper_s"])
+            add(f"{label}: settling / optimal (vs bracket upper end)", r_up, 1.5)
+            add(f"{label}: settling / optimal (vs bracket lower end, strict)",
+                ratio(best, br["lower_s"]), 1.5, undecided=r_up <= 1.5)
+        if at:
+            add(f"{label}: settling / autotuned", ratio(best, at), 0.5,
+                ratio(br["lower_s"], at) if br else None)
+        if sc == "tracking" and br:
+            add("tracking RMSE / autotuned", ratio(g(sc, BEST, "rmse_mk"),
+                                                   g(sc, "autotuned-pid", "rmse_mk")), 0.5,
+                ratio(br["rmse_lower_mk"], g(sc, "autotuned-pid", "rmse_mk")))
+        if nf:
+            add(f"{label}: stability / noise floor (1 Hz)",
+                ratio(g(sc, BEST, "stability_mk", mod), nf["stability_pp_mk"]), 1.5)
+    for mod, bkey in ((FIT_ON, "disturbance"), (RUN_ON, f"disturbance@{RUN_ON}")):
+        label = "disturbance" if mod == FIT_ON else f"robust disturbance on {mod}"
+        at = g("disturbance", "autotuned-pid", "peak_dev_mk", mod)
+        if g("disturbance", BEST, "peak_dev_mk", mod) is None:
+            continue
+        bound = (b.get(bkey) or {}).get("peak_dev_mk")
+        add(f"{label}: peak / autotuned", ratio(g("disturbance", BEST, "peak_dev_mk", mod), at),
+            0.3, ratio(bound, at) if bound is not None else None)
+        if nf:
+            add(f"{label}: stability / noise floor (1 Hz)",
+                ratio(g("disturbance", BEST, "stability_mk", mod), nf["stability_pp_mk"]), 1.5)
     c = max((g(sc, BEST, "compute_p50_ms") or 0.0) for sc in SCENARIOS)
-    add("compute p50 (ms), MPC", c, 2.0, c <= 2.0)
-    for sc, mod in (("step", RUN_ON), ("step+ambient", FIT_ON)):
-        best, at = g(sc, BEST, "settling_s", mod), g(sc, "autotuned-pid", "settling_s", mod)
-        r = ratio(best, at)
-        add(f"robust {sc} on {mod}: settling / autotuned", r, 0.5, r <= 0.5)
-    r = ratio(g("disturbance", BEST, "peak_dev_mk", RUN_ON),
-              g("disturbance", "autotuned-pid", "peak_dev_mk", RUN_ON))
-    add(f"robust disturbance on {RUN_ON}: peak / autotuned", r, 0.3, r <= 0.3)
+    add("compute p50 (ms), MPC (largest over the scenarios)", c, 2.0)
     return "\n".join(rows)
 
 
+# (scenario, module, controllers, time window (s), error zoom (mK) or None for absolute Tc)
+FIGURES = {
+    "step": ("step", FIT_ON, ("pid", "autotuned-pid", "mpc", "mpc-oracle", "ukf+ff+pid"),
+             (4.5, 12.0), None),
+    "tracking": ("tracking", FIT_ON, ("autotuned-pid", "mpc", "pinn+pid", "ukf+ff+pid"),
+                 (0.0, 155.0), None),
+    "disturbance": ("disturbance", FIT_ON, ("pid", "autotuned-pid", "mpc", "pinn+pid",
+                                            "ukf+ff+pid"), (29.5, 36.0), 300.0),
+    "robust": ("step", RUN_ON, ("autotuned-pid", "mpc", "mpc-fixed-q"), (4.9, 6.5), 60.0),
+}
+
+
 def plot(out: Path) -> None:
+    """One PNG per figure: both presets side by side, T_c (or its error) above the current."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), squeeze=False)
-    for j, preset in enumerate(PRESETS):
-        for c in ("pid", "autotuned-pid", "mpc", "mpc-oracle"):
-            p = out / "runs" / f"{preset}__step__{FIT_ON}__{c.replace('+', '_')}.npz"
-            if not p.is_file():
-                continue
-            d = np.load(p)
-            m = (d["t"] > 4.5) & (d["t"] < 12)
-            axes[0][j].plot(d["t"][m], d["tc"][m], label=c)
-            axes[1][j].plot(d["t"][m], d["u"][m], label=c)
-        axes[0][j].axhspan(26.99, 27.01, color="0.85")
-        axes[0][j].set_title(f"{preset}: step 25 -> 27 °C (true Tc)")
-        axes[0][j].set_ylim(24.9, 27.3)
-        axes[1][j].set_ylabel("current (A)")
-        axes[1][j].set_xlabel("t (s)")
-        axes[0][j].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "baselines_step.png", dpi=110)
+    for fig_name, (sc, mod, ctrls, (t0, t1), zoom) in FIGURES.items():
+        fig, axes = plt.subplots(2, 2, figsize=(12, 7), squeeze=False, sharex="col")
+        drawn = False
+        for j, preset in enumerate(PRESETS):
+            for c in ctrls:
+                p = out / "runs" / f"{preset}__{sc}__{mod}__{c.replace('+', '_')}.npz"
+                if not p.is_file():
+                    continue
+                d = np.load(p)
+                m = (d["t"] >= t0) & (d["t"] <= t1)
+                y = 1e3 * (d["tc"] - d["r"]) if zoom else d["tc"]
+                axes[0][j].plot(d["t"][m], y[m], label=c, lw=1)
+                axes[1][j].plot(d["t"][m], d["u"][m], label=c, lw=1)
+                drawn = True
+            if zoom:
+                axes[0][j].axhspan(-10, 10, color="0.88")
+                axes[0][j].set_ylim(-zoom, zoom)
+                axes[0][j].set_ylabel("T_c − setpoint (mK)")
+            else:
+                axes[0][j].set_ylabel("true T_c (°C)")
+            axes[0][j].set_title(f"{preset}: {sc} on {mod}")
+            axes[1][j].set_ylabel("current (A)")
+            axes[1][j].set_xlabel("t (s)")
+            axes[0][j].legend(fontsize=8)
+        fig.tight_layout()
+        if drawn:
+            fig.savefig(out / f"baselines_{fig_name}.png", dpi=110)
+        plt.close(fig)
 
 
 def main() -> None:

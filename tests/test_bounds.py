@@ -33,3 +33,27 @@ def test_settling_bracket_is_ordered_and_tight_on_the_paper_preset() -> None:
     # cooling steps are slower than heating ones (Joule heat opposes the Peltier cooling)
     down = settling_bracket(p, 27.0, 24.0, tail_s=10.0)
     assert down["lower_s"] > b["lower_s"]
+
+
+def test_error_energy_bracket_bounds_a_real_controller() -> None:
+    """The certified lower bound on ∫e² holds for the best controller we have (mpc-oracle), and
+    the bracket is ordered."""
+    import numpy as np
+
+    from tecctl.control.bounds import settling_bracket
+    from tecctl.control.loop import run_closed_loop
+    from tecctl.control.mpc import MpcController
+    from tecctl.control.scenarios import Scenario
+    from tecctl.plant.params import module_params
+    from tecctl_drivers.sim import SimDriver
+
+    p = module_params("butterfly", "SN0001")
+    b = settling_bracket(p, 25.0, 27.0, tail_s=5.0)
+    assert 0.0 < b["sq_err_lower"] <= b["sq_err_upper"]
+    scen = Scenario("s", "", 4.0, 25.0, [(0.0, 25.0), (0.5, 27.0)])
+    with SimDriver(preset="butterfly", module="SN0001") as drv:
+        out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
+    e = out.tc_true - out.setpoint
+    energy = float(np.sum(e * e)) * 0.01
+    # within 4 % of the bound: the MPC is close to the physical limit, and never below it
+    assert b["sq_err_lower"] * (1 - 1e-3) <= energy <= 1.04 * b["sq_err_lower"]

@@ -101,7 +101,7 @@ def test_estimator_option_filters_other_controllers(fitted: tuple[Path, dict[str
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
     assert set(data["controllers"]) == {"pinn+pid+ukf"}
-    assert data["estimator"] == {"meas_std_k": 0.002, "q_dist_w": 0.003}
+    assert data["estimator"] == {"meas_std_k": 0.002}  # the estimator's own noise defaults
     assert "tm_est_rmse_mk" in data["controllers"]["pinn+pid+ukf"]
 
 
@@ -117,7 +117,9 @@ def test_bad_input_is_one_line(fitted: tuple[Path, dict[str, Any]], tmp_path: Pa
                  ["-c", "ukf+ff+pid"],
                  ["-c", "pid", "--estimator", "kf", "--model", str(out)],
                  ["-c", "ukf+ff+pid", "--estimator", "ekf", "--model", str(out)],
-                 ["-c", "ukf+ff+pid", "--model", str(out), "--meas-noise-mk", "0"]):
+                 ["-c", "ukf+ff+pid", "--model", str(out), "--meas-noise-mk", "0"],
+                 ["--model", str(out), "--q-boost", "0.5"],
+                 ["--model", str(out), "--q-dist", "-1"]):
         res = runner.invoke(app, ["control", "-s", "step", *args])
         assert res.exit_code == 2, (args, res.output)
         text = res.stderr.strip()

@@ -108,6 +108,38 @@ def test_step_returns_posterior_and_settings() -> None:
         make_estimator("kf", p)
 
 
+@pytest.mark.parametrize("kind", ["ukf", "ekf"])
+def test_adaptive_process_noise_opens_on_model_error_only(kind: str) -> None:
+    """With the module's own model the averaged NIS stays near 1 and Q is (almost always) left
+    alone; with another module's model the step's innovations open Q up, and the filter follows
+    the measured Tc more closely through the transient than with a fixed Q."""
+    p_true = module_params("paper", "SN0002")
+    tr = closed_loop(p_true, duration_s=12.0, load_step_at=99.0)
+    scales = {}
+    for label, p_model in (("own", p_true), ("other", module_params("paper", "SN0001"))):
+        est = make_estimator(kind, p_model, q_dist_w=3e-4, q_boost=100.0)
+        est.reset(float(tr["meas"][0]))
+        s = []
+        for z, u in zip(tr["meas"], tr["current"], strict=True):
+            est.step(float(z), float(u), DT)
+            s.append(est.q_scale)
+        scales[label] = np.array(s)
+    assert np.mean(scales["own"] > 1.0) < 0.05
+    assert scales["other"].max() > 100.0
+    assert est.config()["q_boost"] == 100.0
+    # the transient: Tc estimate error of the adaptive vs the fixed filter on the wrong model
+    errs = []
+    for boost in (100.0, 1.0):
+        est = make_estimator(kind, module_params("paper", "SN0001"), q_dist_w=3e-4, q_boost=boost)
+        est.reset(float(tr["meas"][0]))
+        e = [est.step(float(z), float(u), DT)[0] - tc
+             for z, u, tc in zip(tr["meas"], tr["current"], tr["tc"], strict=True)]
+        errs.append(float(np.sqrt(np.mean(np.square(e[200:400])))))
+    assert errs[0] < 0.7 * errs[1]
+    with pytest.raises(ValueError):
+        make_estimator(kind, p_true, q_boost=0.5)
+
+
 def test_evaluate_on_log_reports_hidden_rmse() -> None:
     p = module_params("paper", "SN0001")
     # a sweep-like log at 0.1 s: two short open-loop runs from rest, with simulator truth

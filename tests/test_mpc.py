@@ -33,3 +33,18 @@ def test_mpc_oracle_step_respects_limit_and_settles() -> None:
         out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
     assert np.abs(out.current).max() <= 1.5
     assert out.metrics["settling_s"] < 1.0
+
+
+def test_adaptive_estimator_makes_mpc_robust_to_module_spread() -> None:
+    """The model of SN0001 on module SN0002 (±10 % spread): the innovation-adaptive filter lets
+    the MPC settle the 2 K step in a fraction of the time the same MPC with a fixed process
+    noise needs (measured 0.17 s vs 0.69 s), with a small overshoot."""
+    p = module_params("paper", "SN0001")
+    scen = Scenario("s", "", 4.0, 25.0, [(0.0, 25.0), (0.5, 27.0)])
+    out = {}
+    for label, kw in (("adaptive", {}), ("fixed", {"q_boost": 1.0, "q_dist_w": 3e-3})):
+        with SimDriver(preset="paper", module="SN0002") as drv:
+            out[label] = run_closed_loop(drv, MpcController(p, "mpc", **kw), scen).metrics
+    assert out["adaptive"]["settling_s"] < 0.3
+    assert out["adaptive"]["settling_s"] < 0.5 * out["fixed"]["settling_s"]
+    assert out["adaptive"]["overshoot_mk"] < 20.0 < out["fixed"]["overshoot_mk"]

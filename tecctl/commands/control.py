@@ -78,9 +78,13 @@ def control(
              "--model with a grey-box model.")] = None,
     meas_noise_mk: Annotated[float, typer.Option(
         help="Estimator measurement noise (mK, 1 sigma); default the sim sensor's 2 mK.")] = 2.0,
-    q_dist: Annotated[float, typer.Option(
-        help="Estimator process noise of the heat-load disturbance random walk (W/sqrt(s)).")
-                      ] = 3e-3,
+    q_dist: Annotated[float | None, typer.Option(
+        help="Estimator process noise of the heat-load disturbance random walk (W/sqrt(s)); "
+             "default 3e-3, for mpc 3e-4 (its filter is adaptive).")] = None,
+    q_boost: Annotated[float | None, typer.Option(
+        help="Innovation-adaptive process noise: the most the estimator may scale its noise "
+             "amplitudes when the innovations outgrow their spread (1 = fixed Q); default 1, "
+             "for mpc 100.")] = None,
     driver: DriverOpt = "sim",
     module: ModuleOpt = None,
     preset: PresetOpt = "paper",
@@ -132,9 +136,9 @@ def control(
         needs = {n[:-4] for n in names if n.endswith("+pid") and n[:-4] in SURROGATE_FF}
         models = load_models(model, needs) if needs else {}
         if estimator is not None or any(n in ESTIMATED_CONTROLLERS for n in names):
-            models.update(load_estimator_model(model, estimator, meas_noise_mk, q_dist))
+            models.update(load_estimator_model(model, estimator, meas_noise_mk, q_dist, q_boost))
         if "mpc" in names and "greybox" not in models:
-            models.update(load_estimator_model(model, None, meas_noise_mk, q_dist))
+            models.update(load_estimator_model(model, None, meas_noise_mk, q_dist, q_boost))
         models.update(load_baseline_models(names, gains, cls.simulated, preset, module, seed))
         results: dict[str, Any] = {}
         for name in names:
@@ -240,7 +244,8 @@ def load_models(model: Path | None, needs: set[str]) -> dict[str, Any]:
 
 
 def load_estimator_model(model: Path | None, estimator: str | None, meas_noise_mk: float,
-                         q_dist: float) -> dict[str, Any]:
+                         q_dist: float | None = None, q_boost: float | None = None
+                         ) -> dict[str, Any]:
     """The grey-box model and the estimator's noise settings, as ``make_controller`` takes them."""
     from tecctl.control.estimated import ESTIMATORS
 
@@ -252,12 +257,18 @@ def load_estimator_model(model: Path | None, estimator: str | None, meas_noise_m
                           "three-node model; the paper's `-c pid` needs none")
     if not meas_noise_mk > 0:
         raise ConfigError("--meas-noise-mk must be > 0")
-    if not q_dist >= 0:
-        raise ConfigError("--q-dist must be >= 0")
+    opts: dict[str, float] = {"meas_std_k": 1e-3 * meas_noise_mk}
+    if q_dist is not None:
+        if not q_dist >= 0:
+            raise ConfigError("--q-dist must be >= 0")
+        opts["q_dist_w"] = q_dist
+    if q_boost is not None:
+        if not q_boost >= 1:
+            raise ConfigError("--q-boost must be >= 1 (1 = a fixed process noise)")
+        opts["q_boost"] = q_boost
     from tecctl.surrogate.artifact import load_greybox
 
-    return {"greybox": load_greybox(model),
-            "estimator_options": {"meas_std_k": 1e-3 * meas_noise_mk, "q_dist_w": q_dist}}
+    return {"greybox": load_greybox(model), "estimator_options": opts}
 
 
 def load_baseline_models(names: list[str], gains: Path | None, simulated: bool, preset: str,

@@ -259,6 +259,13 @@ def settling_bracket(p: PlantParams, tc0: float, r: float, dt: float = 0.01,
       drift; its settling is achievable, so the optimum is no later.
 
     When the two coincide (they do on both presets to within a period or two) the bound is tight.
+
+    The same two trajectories bracket the *tracking error energy* of the change: while the
+    full-current trajectory is still outside the band, no admissible current can have T_c nearer
+    r (the monotonicity above), so ``sq_err_lower`` = Σ e²·dt over the samples from the change
+    (its own sample, e = tc0 − r, which no controller can touch) to the band is a lower bound on
+    ∫e² over the change for any controller; ``sq_err_upper`` is the dead-beat law's Σ e²·dt
+    (K²·s), achievable. RMSE bound of a run = sqrt(Σ over its changes / duration).
     """
     from tecctl.plant.threenode import make_stepper
 
@@ -270,11 +277,13 @@ def settling_bracket(p: PlantParams, tc0: float, r: float, dt: float = 0.01,
 
     tc, tm, th = x0
     lower = math.nan
+    sq_lower = (tc0 - r) ** 2 * dt
     for k in range(n):
         tc, tm, th = step(tc, tm, th, sign * limit_a, q, ta)
         if sign * (tc - r) >= -band:  # reached (or, between samples, crossed) the band's edge
             lower = (k + 1) * dt
             break
+        sq_lower += (tc - r) ** 2 * dt
 
     tc, tm, th = x0
     e = np.empty(n)
@@ -300,6 +309,8 @@ def settling_bracket(p: PlantParams, tc0: float, r: float, dt: float = 0.01,
         e[k] = tc - r
     t = (np.arange(n) + 1) * dt
     upper = _settle_time(t, e, band)
+    sq_upper = (tc0 - r) ** 2 * dt + float(np.sum(e * e)) * dt
     return {"lower_s": float(lower), "upper_s": float(upper),
+            "sq_err_lower": float(sq_lower), "sq_err_upper": sq_upper,
             "held_error_mk": 1e3 * float(np.max(np.abs(e[round(upper / dt):]))) if upper < t[-1]
             else math.nan}

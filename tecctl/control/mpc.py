@@ -6,7 +6,13 @@ Every cycle (10 ms):
    for the UKF) over the same model filters the measured T_c with the board's actual current of
    the last period, giving x̂ = (T_c, T_m, T_h) and the heat-load disturbance q̂_d. The
    prediction adds q̂_d to the model's heat load: that is the offset-free tracking (a wrong
-   heat load, ambient or gain shows up as q̂_d and is cancelled at steady state).
+   heat load, ambient or gain shows up as q̂_d and is cancelled at steady state). The filter's
+   process noise is innovation-adaptive (``q_boost``, see :mod:`tecctl.estimate.kalman`): small
+   in steady state (heat-load walk 3e-4 W/√s, a tenth of the estimators' default, so little
+   sensor noise reaches the current), opened up automatically when the innovations outgrow
+   their spread — in a transient on a module whose parameters differ from the model's. On
+   the paper preset this took the step on a ±10 % module (SN0002, model of SN0001) from 0.71 s
+   to 0.17 s and the steady-state p-p from 3.1 to 1.7 mK (benchmarks/reports/baselines.md).
 2. **Model.** The right-hand side is linearised about x̂: a state Jacobian J (at the last
    applied current) and the input term g(u) = f(x̂, u) − f(x̂, 0), which at fixed temperatures is
    *exactly* quadratic in u (Peltier ∝ u, Joule ∝ u²), so g(u) = g1·u + g2·u² from three
@@ -46,6 +52,8 @@ from tecctl.errors import ConfigError
 from tecctl.plant.params import PlantParams
 from tecctl.plant.threenode import make_rhs
 
+MPC_Q_DIST_W = 3e-4  # W/sqrt(s), steady state (the estimators' default is 3e-3)
+MPC_Q_BOOST = 100.0  # cap of the adaptive amplitude scale
 DEFAULT_BLOCKS = (1, 1, 2, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 80)
 
 
@@ -112,6 +120,9 @@ class MpcController(Controller):
         self.h = self.blocks * dt
         self.rho = rho
         self.terminal = terminal
+        # a small steady-state disturbance noise (low loop noise) that opens up when the
+        # innovations outgrow their spread (model error in a transient): see kalman.py
+        noise = {"q_dist_w": MPC_Q_DIST_W, "q_boost": MPC_Q_BOOST, **noise}
         self.state = StateEstimate(estimator, params, **noise)
         self._rhs = make_rhs(params)
         self.q0, self.ta = float(params.q_laser), float(params.t_amb)

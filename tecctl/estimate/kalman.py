@@ -12,7 +12,17 @@ on Python floats) and the noise model:
 * process noise as continuous white-noise intensities, ``Q = diag(q^2) * dt``:
   ``q_temp_k`` = (1e-3, 1e-3, 1e-3) K/sqrt(s) on the node temperatures (model error) and
   ``q_dist_w`` = 3e-3 W/sqrt(s) on the heat-load random walk;
-* initial covariance ``P0 = diag(2 mK, 0.3 K, 0.3 K, 0.02 W)^2``.
+* initial covariance ``P0 = diag(2 mK, 0.3 K, 0.3 K, 0.02 W)^2``;
+* optionally (``q_boost`` > 1) innovation-adaptive process noise: the normalised innovation
+  squared ``nis = y^2 / S`` is averaged with a time constant ``nis_tau_s`` (0.1 s) and the whole
+  ``Q`` of the next step is scaled by ``clip((nis_avg / nis_gate)^2, 1, q_boost^2)``. A
+  well-modelled plant in steady state has ``nis_avg`` ≈ 1, below the gate (4), so the filter
+  keeps its small steady-state gain (little sensor noise reaches the loop); a model error that
+  shows in a transient (another module's parameters, a heat-load step) drives the innovations
+  far beyond their predicted spread, and within a few periods the filter follows the
+  measurement and re-estimates the disturbance instead of trusting the wrong model. It is the
+  T_c term that does the work (scaling only the disturbance term recovers much less).
+  (Covariance matching in the sense of Mehra 1972, gated.)
 
 ``UkfEstimator`` is filterpy's :class:`UnscentedKalmanFilter` with :class:`MerweScaledSigmaPoints`
 (filterpy pinned at 2.0.0; its UKF re-draws the sigma points after ``predict``). The sigma-point
@@ -89,9 +99,18 @@ class _Estimator:
     def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
                  q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
                  q_dist_w: float = DEFAULT_Q_DIST_W,
-                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD) -> None:
+                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
+                 q_boost: float = 1.0, nis_gate: float = 4.0,
+                 nis_tau_s: float = 0.1) -> None:
         if meas_std_k <= 0:
             raise ValueError("meas_std_k must be > 0 (R = 0 makes the filter singular)")
+        if q_boost < 1.0 or nis_gate <= 0 or nis_tau_s <= 0:
+            raise ValueError("q_boost must be >= 1, nis_gate and nis_tau_s > 0")
+        self.q_boost = float(q_boost)
+        self.nis_gate = float(nis_gate)
+        self.nis_tau_s = float(nis_tau_s)
+        self.nis_avg = 1.0
+        self.q_scale = 1.0
         self.params = params
         self.meas_std_k = float(meas_std_k)
         self.q_psd = np.array([*q_temp_k, q_dist_w], dtype=float) ** 2
@@ -105,7 +124,27 @@ class _Estimator:
         return {"kind": self.kind, "meas_std_k": self.meas_std_k,
                 "q_temp_k_per_sqrt_s": [float(v) for v in q[:3]],
                 "q_dist_w_per_sqrt_s": float(q[3]),
+                "q_boost": self.q_boost, "nis_gate": self.nis_gate,
+                "nis_tau_s": self.nis_tau_s,
                 "p0_std": [float(v) for v in np.sqrt(np.diag(self.p0))]}
+
+    def _q(self, dt: float) -> np.ndarray:
+        """Process-noise covariance of the next step (scaled by the adaptation)."""
+        q = self.q_psd * dt
+        if self.q_scale != 1.0:
+            q *= self.q_scale
+        return np.diag(q)
+
+    def _adapt(self, innovation: float, innovation_var: float, dt: float) -> None:
+        """Update the averaged NIS and the process-noise scale used by the next step."""
+        self.nis_avg += (dt / (self.nis_tau_s + dt)) * (
+            innovation * innovation / innovation_var - self.nis_avg)
+        if self.q_boost > 1.0:
+            ratio = self.nis_avg / self.nis_gate
+            self.q_scale = min(max(ratio * ratio, 1.0), self.q_boost**2)
+
+    def _restart_adaptation(self) -> None:
+        self.nis_avg, self.q_scale = 1.0, 1.0
 
     def _x0(self, tc: float, tm: float | None, th: float | None, q_dist: float) -> np.ndarray:
         rm, rh = rest_state(self.params, tc)
@@ -161,8 +200,9 @@ class UkfEstimator(_Estimator):
                  q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
                  q_dist_w: float = DEFAULT_Q_DIST_W,
                  p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
-                 alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0) -> None:
-        super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std)
+                 alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0,
+                 **adaptive: float) -> None:
+        super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std, **adaptive)
         pts = MerweScaledSigmaPoints(4, alpha=alpha, beta=beta, kappa=kappa)
         self.ukf = _FastUKF(dim_x=4, dim_z=1, dt=0.01, hx=_hx, fx=self._fx, points=pts)
         self.ukf.R = self._R
@@ -185,13 +225,15 @@ class UkfEstimator(_Estimator):
         """Start at ``tc`` with the hidden nodes at rest given it unless given."""
         self.ukf.x = self._x0(tc, tm, th, q_dist)
         self.ukf.P = self.p0.copy()
+        self._restart_adaptation()
 
     def step(self, tc_meas: float, current: float, dt: float) -> np.ndarray:
         u = self.ukf
-        u.Q = np.diag(self.q_psd * dt)
+        u.Q = self._q(dt)
         u.predict(dt=dt, UT=_ut_sym, current=current)
         u.update(np.array([tc_meas]), UT=_ut_sym)
         u.P = _sym_pd(u.P)
+        self._adapt(float(u.y[0]), float(u.S[0, 0]), dt)
         return u.x.copy()
 
 
@@ -232,8 +274,8 @@ class EkfEstimator(_Estimator):
                  q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
                  q_dist_w: float = DEFAULT_Q_DIST_W,
                  p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
-                 fd_step: float = 1e-3) -> None:
-        super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std)
+                 fd_step: float = 1e-3, **adaptive: float) -> None:
+        super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std, **adaptive)
         self.ekf = ExtendedKalmanFilter(dim_x=4, dim_z=1)
         self.ekf.R = self._R
         self.fd_step = fd_step
@@ -251,6 +293,7 @@ class EkfEstimator(_Estimator):
               q_dist: float = 0.0) -> None:
         self.ekf.x = self._x0(tc, tm, th, q_dist)
         self.ekf.P = self.p0.copy()
+        self._restart_adaptation()
 
     def _linearise(self, x: list[float], current: float, dt: float
                    ) -> tuple[tuple[float, ...], np.ndarray]:
@@ -268,12 +311,13 @@ class EkfEstimator(_Estimator):
         k = self.ekf
         x1, jac = self._linearise(k.x.tolist(), current, dt)
         k.F = jac
-        k.Q = np.diag(self.q_psd * dt)
+        k.Q = self._q(dt)
         k.x = np.array(x1)
         k.P = _sym_pd(jac @ k.P @ jac.T + k.Q)
         k.x_prior, k.P_prior = k.x.copy(), k.P.copy()
         k.update(np.array([tc_meas]), _hjac, _hx)
         k.P = _sym_pd(k.P)
+        self._adapt(float(k.y[0]), float(k.S[0, 0]), dt)
         return np.asarray(k.x).copy()
 
 
