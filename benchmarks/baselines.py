@@ -196,7 +196,11 @@ def write_report(out: Path) -> None:
          "--budget 20% --model both`, paper on the `calibration` sweep, butterfly on "
          "`calibration-small`; autotune: relay test + AMIGO, `tecctl tune`). `mpc-oracle` uses "
          "the true module parameters and is for the bounds study only. tecctl's best controller "
-         f"by the evidence below: **`{BEST}`**.\n"]
+         f"by the evidence below: **`{BEST}`** (EKF state with innovation-adaptive process "
+         "noise, the board's current offset planned around, linearised move-blocked QP); "
+         "`mpc-fixed-q` is the same MPC with the estimators' default fixed noise (3e-3 W/√s), "
+         "the ablation of the adaptive filter.\n"]
+    summary: dict[str, list[str]] = {}
     for preset in PRESETS:
         L.append(f"\n## Preset `{preset}`\n")
         b = bounds.get(preset, {})
@@ -221,7 +225,7 @@ def write_report(out: Path) -> None:
                 bb = b[sc]
                 if sc == "disturbance":
                     L.append(f"| **bound** (true model, reacts 1 period late) | — | — | — | — | — "
-                             f"| {f(bb.get('peak_dev_mk'), 1)} | {f(bb.get('recovery_s'))} | — |")
+                             f"| {f(bb.get('peak_dev_mk'), 1)} | — | — |")
                 else:
                     br = bb.get("bracket", {})
                     L.append(f"| **bound, certified bracket** (true nonlinear plant) | "
@@ -249,6 +253,15 @@ def write_report(out: Path) -> None:
                      "any controller's RMSE (computed from an exactly settled start; a run whose "
                      "sensor-noise offset at the step happens to point toward the target can come "
                      "in ~0.01 % under it); the upper end is the dead-beat law's RMSE.")
+        if "disturbance" in b:
+            L.append("\nDisturbance bound: the least peak |e| after the +0.4 A pulse when the "
+                     "controller can first act one period after its onset (the readback shows it "
+                     "then), from the linearised plant at the settled hold (the first period, "
+                     "which no controller can touch, is most of it). A run can come in a few "
+                     "tenths of a mK under it when its sensor-noise offset at the onset points "
+                     "away from the kick. The same LP's recovery time "
+                     f"({f(b['disturbance'].get('recovery_s'))} s) is not a bound (linearised "
+                     "about the peak-minimising current; `mpc` recovers faster) and is not used.")
         if "step" in b:
             L.append(f"\nStep bound: LP solution {f(b['step']['settling_s'])} s; its re-simulation "
                      f"on the nonlinear plant settles at {f(b['step']['settling_nonlinear_s'])} s "
@@ -281,7 +294,35 @@ def write_report(out: Path) -> None:
                     L.append(f"| {sc} on {mod} | **bound** | — | — | — | — | — | "
                              f"{f(bd.get('peak_dev_mk'), 1)} |")
         L.append("\n### Goals for the best controller\n")
-        L.append(goals(preset, runs, b))
+        table = goals(preset, runs, b)
+        L.append(table)
+        summary[preset] = [row for row in table.splitlines()[2:] if not row.endswith("| yes |")]
+    L.append("\n## What is not met, and why\n")
+    for preset, rows in summary.items():
+        n_total = sum(1 for row in goals(preset, runs, bounds.get(preset, {})).splitlines()[2:])
+        L.append(f"- `{preset}`: {n_total - len(rows)} of {n_total} goals met. "
+                 + ("; ".join(r.split(" | ")[0].lstrip("| ") + " = " + r.split(" | ")[1] + " ("
+                              + r.split(" | ")[4].rstrip(" |") + ")" for r in rows) or "all met")
+                 + ".")
+    L.append(
+        "\nEvery NO above is a goal that the bound alone already misses: no controller can meet "
+        "it on this plant. On `paper` the cold node is driven directly (the Peltier current "
+        "reaches T_c within a period), so a well-tuned PI is already near the time-optimal "
+        "step (0.24 s against 0.16 s) and '≤ 0.5× the auto-tuned settling' would mean settling "
+        "before T_c can even reach the band at full current; the tracking RMSE of a 2–3 K step "
+        "is fixed by the current-limited rise (every controller, the auto-tuned PID included, "
+        "rides the ±1.5 A limit there); the disturbance peak is the kick of the one period "
+        "before any controller can react. 'Undecided' rows: on `butterfly` the bracket's ends "
+        "differ (0.10 s: first entry to the band; 0.45 s: dead-beat), so whether `mpc` is within "
+        "1.5× of the true optimum can be decided only against the upper end (met); the "
+        "linearised LP estimate is not a bound (its re-simulation violates the band).\n\n"
+        "Trade-offs the goals do not score, for the record: on `butterfly` `mpc` overshoots the "
+        "2 K step by ~350 mK for ~0.1 s (minimising squared error, it pre-heats the mount "
+        "through the fast cold node; settling and RMSE are at the bound; a laser line that "
+        "cares about the overshoot itself would want an overshoot constraint, not built); the "
+        "low steady-state process noise that gives the stability figures lets a 1 K ambient "
+        "ramp through as a mean error of ~2 mK on `paper` (vs 0.96 mK auto-tuned; still 5× "
+        "inside ±10 mK).")
     L.append("\nFigures (both presets side by side, true T_c or its error above the current): "
              + ", ".join(f"`baselines_{k}.png` ({v[0]} on {v[1]}: {', '.join(v[2])})"
                          for k, v in FIGURES.items()) + ".\n")

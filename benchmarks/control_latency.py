@@ -47,7 +47,7 @@ def main() -> int:
     names = args.controllers.split(",")
     models = load_models(args.model, {n.split("+")[0] for n in names
                                       if n in ("pinn+pid", "nn+pid")})
-    models.update(load_estimator_model(args.model, None, 2.0, 3e-3))
+    models.update(load_estimator_model(args.model, None, 2.0))  # each controller's own noise defaults
     all_comp: dict[str, list[np.ndarray]] = {n: [] for n in names}
     print(f"| scenario | controller | {' | '.join(COLS)} | compute p50 (ms) | p99 (ms) | wall (s) |")
     print("|" + "---|" * (len(COLS) + 5))

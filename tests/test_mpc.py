@@ -48,3 +48,22 @@ def test_adaptive_estimator_makes_mpc_robust_to_module_spread() -> None:
     assert out["adaptive"]["settling_s"] < 0.3
     assert out["adaptive"]["settling_s"] < 0.5 * out["fixed"]["settling_s"]
     assert out["adaptive"]["overshoot_mk"] < 20.0 < out["fixed"]["overshoot_mk"]
+
+
+def test_mpc_plans_around_a_current_added_after_it() -> None:
+    """A +0.4 A pulse added to the board's current after the controller: the MPC sees it in the
+    readback (readback minus command) and cancels it from the next period, so T_c is back in
+    the ±10 mK band during the pulse instead of sitting off by the pulse's first-period kick."""
+    from tecctl.control.scenarios import Disturbance
+
+    p = module_params("paper", "SN0001")
+    scen = Scenario("pulse", "", 3.0, 25.0, [(0.0, 25.0)],
+                    [Disturbance("current", 1.0, 1.5, 0.4)])
+    with SimDriver(preset="paper", module="SN0001") as drv:
+        out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
+    e = 1e3 * (out.tc_true - out.setpoint)
+    late = (out.t > 1.6) & (out.t < 2.5)  # the second half of the pulse
+    assert np.abs(e[late]).max() < 10.0
+    assert out.metrics["peak_dev_mk"] < 35.0
+    # the commands stay within the limit even though the board's current is offset
+    assert np.abs(out.current[late] - 0.4).max() <= 1.5 + 1e-9

@@ -130,14 +130,18 @@ class MpcController(Controller):
         d = np.eye(self.n) - np.eye(self.n, k=-1)
         self._dtd = rho * (d.T @ d)
         self._uniq, self._inv = np.unique(self.h, return_inverse=True)
-        self.u_plan = np.zeros(self.n)
-        self.u_prev = 0.0
+        self.u_plan = np.zeros(self.n)  # planned *applied* currents of the blocks
+        self.u_prev = 0.0  # applied current of the last period (as planned)
+        self.u_cmd = 0.0  # the last command sent
+        self.offset = 0.0  # board current minus command: an input disturbance, seen directly
         self.qp_iters = 0
 
     def reset(self, measurement: float, current: float) -> None:
         self.state.reset(measurement, current)
         self.u_plan[:] = current
         self.u_prev = current
+        self.u_cmd = current
+        self.offset = 0.0
 
     def _model(self, x: np.ndarray, u_lin: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -158,7 +162,9 @@ class MpcController(Controller):
         return jac, f0, g1, g2
 
     def plan(self, setpoint: float) -> np.ndarray:
-        """Solve the QP from the present estimate; returns the planned block currents."""
+        """Solve the QP from the present estimate; returns the planned block currents (applied
+        at the board: the command plus the input offset, bounded so the command is within
+        ±limit)."""
         x = self.state.est.x
         jac, f0, g1, g2 = self._model(x, self.u_prev)
         lam, vec = np.linalg.eig(jac)
@@ -196,19 +202,25 @@ class MpcController(Controller):
         s1 = -(jinv @ gk[-1])[0]
         hmat[-1, -1] += self.terminal * s1 * s1
         grad[-1] += self.terminal * s1 * (tc + s0 - setpoint)
-        u, self.qp_iters = solve_box_qp(hmat, grad, -self.limit, self.limit, self.u_plan)
+        lo, hi = -self.limit + self.offset, self.limit + self.offset
+        u, self.qp_iters = solve_box_qp(hmat, grad, lo, hi, np.clip(self.u_plan, lo, hi))
         return u
 
     def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
         self.state.step(measurement, current, dt)
+        # The board's current of the last period against what was commanded: a current added
+        # after the controller (a pulse, a board offset) is planned around at once instead of
+        # being left to the slow heat-load state (which would hold T_c off for the pulse).
+        self.offset = float(current) - self.u_cmd
         u = self.plan(setpoint)
         # warm start of the next cycle: the plan, re-anchored at the next period
         self.u_plan = u
-        u0 = float(u[0])
-        self.u_prev = u0
-        self.last = {"u_ff": 0.0, "u_fb": u0, "alpha_ff": 0.0, "qp_iters": float(self.qp_iters),
+        self.u_prev = float(u[0])
+        self.u_cmd = min(self.limit, max(-self.limit, self.u_prev - self.offset))
+        self.last = {"u_ff": 0.0, "u_fb": self.u_cmd, "alpha_ff": 0.0,
+                     "qp_iters": float(self.qp_iters), "current_offset_a": self.offset,
                      **self.state.diagnostics()}
-        return u0
+        return self.u_cmd
 
 
 def _plant(models: dict[str, Any], key: str) -> PlantParams | None:
