@@ -103,12 +103,17 @@ class MpcController(Controller):
     :param rho: weight of the current moves (A⁻²·K²·s); the trade between speed and the sensor
         noise passed to the current.
     :param terminal: weight of the steady-state term (K⁻²·K²).
+    :param plan_offset: plan with the board's current offset (readback of the last period minus
+        its command) as a known input disturbance. It assumes the readback is the current of
+        the period just gone, as on the simulator and the emulated boards; a board whose
+        readback lags its command by more than a period would turn that lag into a false offset,
+        so turn it off there (the heat-load state then absorbs a current offset, more slowly).
     """
 
     def __init__(self, params: PlantParams, name: str = "mpc", dt: float = 0.01,
                  limit_a: float = 1.5, blocks: tuple[int, ...] = DEFAULT_BLOCKS,
                  rho: float = 2e-5, terminal: float = 3.0, estimator: str = "ekf",
-                 **noise: Any) -> None:
+                 plan_offset: bool = True, **noise: Any) -> None:
         super().__init__()
         from tecctl.control.estimated import StateEstimate
 
@@ -120,6 +125,7 @@ class MpcController(Controller):
         self.h = self.blocks * dt
         self.rho = rho
         self.terminal = terminal
+        self.plan_offset = plan_offset
         # a small steady-state disturbance noise (low loop noise) that opens up when the
         # innovations outgrow their spread (model error in a transient): see kalman.py
         noise = {"q_dist_w": MPC_Q_DIST_W, "q_boost": MPC_Q_BOOST, **noise}
@@ -211,7 +217,7 @@ class MpcController(Controller):
         # The board's current of the last period against what was commanded: a current added
         # after the controller (a pulse, a board offset) is planned around at once instead of
         # being left to the slow heat-load state (which would hold T_c off for the pulse).
-        self.offset = float(current) - self.u_cmd
+        self.offset = float(current) - self.u_cmd if self.plan_offset else 0.0
         u = self.plan(setpoint)
         # warm start of the next cycle: the plan, re-anchored at the next period
         self.u_plan = u
