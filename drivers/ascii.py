@@ -35,7 +35,7 @@ from tecctl.errors import (
     DriverTimeout,
 )
 from tecctl_drivers.base import Driver, Limits, Sample
-from tecctl_drivers.serial_link import open_serial
+from tecctl_drivers.serial_link import SerialLink
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +90,7 @@ def parse_error_code(line: str) -> int:
     return int(head)
 
 
-class AsciiDriver(Driver):
+class AsciiDriver(SerialLink, Driver):
     """A SCPI-like TEC source driven in constant-current mode.
 
     :param port: serial device or pyserial URL (required).
@@ -102,6 +102,7 @@ class AsciiDriver(Driver):
 
     name: ClassVar[str] = "ascii"
     description: ClassVar[str] = "Arroyo-style SCPI TEC sources (line-based serial)"
+    link_name = "the TEC source"
 
     def __init__(self, *, port: str | None = None, baud: int | None = None,
                  timeout: float = 0.25, retries: int = 2,
@@ -128,9 +129,7 @@ class AsciiDriver(Driver):
 
     # -- transport ---------------------------------------------------------------------------
     def _open_device(self) -> None:
-        self._ser = open_serial(self.port, self.baud, self.timeout, "port")
-        self._rx.clear()
-        self._link_lost = None
+        self._open_link(self.baud, self.timeout, "port")
         try:
             self._ser.reset_input_buffer()
             self.identification = self._query(self.cmd["identify"], lambda s: s.strip())
@@ -149,30 +148,8 @@ class AsciiDriver(Driver):
             self._release()
             raise
 
-    def _close_device(self) -> None:
-        self._release()
-
-    def _release(self) -> None:
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except Exception as exc:
-                log.debug("closing %s: %s", self.port, exc)
-            self._ser = None
-
-    def _lost(self, exc: BaseException) -> DriverOperationError:
-        self._link_lost = str(exc) or type(exc).__name__
-        return DriverOperationError(f"link to the TEC source on {self.port} lost: "
-                                    f"{self._link_lost}")
-
     def _send(self, command: str) -> None:
-        if self._link_lost is not None or self._ser is None:
-            raise DriverOperationError(f"link to the TEC source on {self.port} lost: "
-                                       f"{self._link_lost or 'port closed'}")
-        try:
-            self._ser.write(command.encode(self._enc) + self._term)
-        except Exception as exc:
-            raise self._lost(exc) from None
+        self._write_bytes(command.encode(self._enc) + self._term)
 
     def _read_line(self, deadline: float) -> str | None:
         while True:
@@ -189,11 +166,7 @@ class AsciiDriver(Driver):
                 raise ReplyError("over-long reply line")
             if time.monotonic() >= deadline:
                 return None
-            try:
-                chunk = self._ser.read(max(1, min(self._ser.in_waiting, MAX_LINE)))
-            except Exception as exc:
-                raise self._lost(exc) from None
-            self._rx += chunk
+            self._read_chunk(max(1, min(self._ser.in_waiting, MAX_LINE)))
 
     def _flush_input(self) -> None:
         self._rx.clear()

@@ -41,7 +41,7 @@ from tecctl.errors import (
     DriverTimeout,
 )
 from tecctl_drivers.base import Driver, Limits, Sample
-from tecctl_drivers.serial_link import open_serial
+from tecctl_drivers.serial_link import SerialLink
 
 log = logging.getLogger(__name__)
 
@@ -189,7 +189,7 @@ class StaleReply(FrameError):
 
 
 # -- the driver -------------------------------------------------------------------------------
-class MeComDriver(Driver):
+class MeComDriver(SerialLink, Driver):
     """A Meerstetter TEC controller driven in live-current mode.
 
     :param port: serial device (``/dev/ttyUSB0``) or any pyserial URL (``socket://host:50000``,
@@ -206,6 +206,7 @@ class MeComDriver(Driver):
 
     name: ClassVar[str] = "mecom"
     description: ClassVar[str] = "Meerstetter TEC boards over MeCom serial/TCP"
+    link_name = "MeCom board"
 
     def __init__(self, *, port: str | None = None, address: int = 0, baud: int = 57600,
                  timeout: float = 0.25, retries: int = 2, instance: int = 1,
@@ -233,9 +234,7 @@ class MeComDriver(Driver):
 
     # -- transport ---------------------------------------------------------------------------
     def _open_device(self) -> None:
-        self._ser = open_serial(self.port, self.baud, self.timeout, "MeCom port")
-        self._rx.clear()
-        self._link_lost = None
+        self._open_link(self.baud, self.timeout, "MeCom port")
         try:
             self._ser.reset_input_buffer()
             self.identification = self._request("?IF", "ident").rstrip()
@@ -258,29 +257,6 @@ class MeComDriver(Driver):
             self._release()
             raise
 
-    def _close_device(self) -> None:
-        self._release()
-
-    def _release(self) -> None:
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except Exception as exc:  # closing a dead link must not mask the real error
-                log.debug("closing %s: %s", self.port, exc)
-            self._ser = None
-
-    def _lost(self, exc: BaseException) -> DriverOperationError:
-        self._link_lost = str(exc) or type(exc).__name__
-        return DriverOperationError(f"link to MeCom board on {self.port} lost: {self._link_lost}")
-
-    def _write(self, frame: bytes) -> None:
-        if self._link_lost is not None or self._ser is None:
-            raise DriverOperationError(f"link to MeCom board on {self.port} lost: "
-                                       f"{self._link_lost or 'port closed'}")
-        try:
-            self._ser.write(frame)
-        except Exception as exc:  # pyserial raises SerialException / OSError / timeouts
-            raise self._lost(exc) from None
 
     def _read_frame(self, deadline: float) -> bytes | None:
         """The next ``\\r``-terminated frame, or None at the deadline. Reads in chunks sized to
@@ -297,11 +273,7 @@ class MeComDriver(Driver):
             if time.monotonic() >= deadline:
                 return None
             want = next(n for n in _FRAME_LENGTHS if n > len(self._rx)) - len(self._rx)
-            try:
-                chunk = self._ser.read(want)
-            except Exception as exc:
-                raise self._lost(exc) from None
-            self._rx += chunk
+            self._read_chunk(want)
 
     # -- requests ----------------------------------------------------------------------------
     def _next_seq(self) -> int:
@@ -324,7 +296,7 @@ class MeComDriver(Driver):
             seq = self._next_seq()
             frame = build_frame(self.address, seq, payload)
             req_crc = int(frame[-5:-1], 16)
-            self._write(frame)
+            self._write_bytes(frame)
             deadline = time.monotonic() + self.timeout
             try:
                 while True:

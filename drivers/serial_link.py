@@ -1,12 +1,13 @@
 """The serial transport the line-based drivers share (MeCom, ASCII): opening a device path or any
-pyserial URL, and the TCP tweak a ``socket://`` link needs. pyserial is imported here, lazily."""
+pyserial URL, the TCP tweak a ``socket://`` link needs, and the link bookkeeping
+(:class:`SerialLink`). pyserial is imported here, lazily."""
 
 from __future__ import annotations
 
 import logging
 from typing import Any
 
-from tecctl.errors import DriverNotAvailable
+from tecctl.errors import DriverNotAvailable, DriverOperationError
 
 log = logging.getLogger(__name__)
 
@@ -39,3 +40,53 @@ def _no_delay(ser: Any) -> None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError as exc:  # not a TCP socket
             log.debug("TCP_NODELAY: %s", exc)
+
+
+class SerialLink:
+    """The link bookkeeping MeCom and ASCII share, mixed in before :class:`Driver`: the open port
+    ``_ser``, the receive buffer ``_rx`` and, once a read or write has failed, ``_link_lost``
+    (every later request then fails at once with the first cause instead of timing out).
+    ``link_name`` names the far end in the one-line errors."""
+
+    link_name: str = "the board"
+    port: str
+    _ser: Any
+    _rx: bytearray
+    _link_lost: str | None
+
+    def _open_link(self, baud: int, timeout: float, what: str) -> None:
+        self._ser = open_serial(self.port, baud, timeout, what)
+        self._rx.clear()
+        self._link_lost = None
+
+    def _close_device(self) -> None:
+        self._release()
+
+    def _release(self) -> None:
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            except Exception as exc:  # closing a dead link must not mask the real error
+                log.debug("closing %s: %s", self.port, exc)
+            self._ser = None
+
+    def _lost(self, exc: BaseException) -> DriverOperationError:
+        self._link_lost = str(exc) or type(exc).__name__
+        return DriverOperationError(f"link to {self.link_name} on {self.port} lost: "
+                                    f"{self._link_lost}")
+
+    def _write_bytes(self, data: bytes) -> None:
+        if self._link_lost is not None or self._ser is None:
+            raise DriverOperationError(f"link to {self.link_name} on {self.port} lost: "
+                                       f"{self._link_lost or 'port closed'}")
+        try:
+            self._ser.write(data)
+        except Exception as exc:  # pyserial raises SerialException / OSError / timeouts
+            raise self._lost(exc) from None
+
+    def _read_chunk(self, size: int) -> None:
+        """Append up to ``size`` bytes (what arrives within the port's read slice) to ``_rx``."""
+        try:
+            self._rx += self._ser.read(size)
+        except Exception as exc:
+            raise self._lost(exc) from None
