@@ -200,7 +200,7 @@ def write_report(out: Path) -> None:
          "noise, the board's current offset planned around, linearised move-blocked QP); "
          "`mpc-fixed-q` is the same MPC with the estimators' default fixed noise (3e-3 W/√s), "
          "the ablation of the adaptive filter.\n"]
-    summary: dict[str, list[str]] = {}
+    summary: dict[str, list[Goal]] = {}
     for preset in PRESETS:
         L.append(f"\n## Preset `{preset}`\n")
         b = bounds.get(preset, {})
@@ -294,16 +294,18 @@ def write_report(out: Path) -> None:
                     L.append(f"| {sc} on {mod} | **bound** | — | — | — | — | — | "
                              f"{f(bd.get('peak_dev_mk'), 1)} |")
         L.append("\n### Goals for the best controller\n")
-        table = goals(preset, runs, b)
-        L.append(table)
-        summary[preset] = [row for row in table.splitlines()[2:] if not row.endswith("| yes |")]
+        rows = goals(preset, runs, b)
+        L.append("| goal | value | target | bound-limited best | met |\n|---|---|---|---|---|")
+        L += [f"| {name} | {f(val)} | {f(target)} | "
+              f"{f(possible) if possible is not None else '—'} | {verdict} |"
+              for name, val, target, possible, verdict in rows]
+        summary[preset] = rows
     L.append("\n## What is not met, and why\n")
     for preset, rows in summary.items():
-        n_total = sum(1 for row in goals(preset, runs, bounds.get(preset, {})).splitlines()[2:])
-        L.append(f"- `{preset}`: {n_total - len(rows)} of {n_total} goals met. "
-                 + ("; ".join(r.split(" | ")[0].lstrip("| ") + " = " + r.split(" | ")[1] + " ("
-                              + r.split(" | ")[4].rstrip(" |") + ")" for r in rows) or "all met")
-                 + ".")
+        missed = [(name, val, verdict) for name, val, _, _, verdict in rows if verdict != "yes"]
+        L.append(f"- `{preset}`: {len(rows) - len(missed)} of {len(rows)} goals met. "
+                 + ("; ".join(f"{name} = {f(val)} ({verdict})" for name, val, verdict in missed)
+                    or "all met") + ".")
     L.append(
         "\nEvery NO above is a goal that the bound alone already misses: no controller can meet "
         "it on this plant. On `paper` the cold node is driven directly (the Peltier current "
@@ -329,11 +331,15 @@ def write_report(out: Path) -> None:
     (out / "baselines.md").write_text("\n".join(L) + "\n")
 
 
-def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> str:
-    """The goal table of one preset. "bound-limited best" is the ratio the physical bound alone
+# (goal, value, target, bound-limited best or None, verdict)
+Goal = tuple[str, float, float, float | None, str]
+
+
+def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> list[Goal]:
+    """The goals of one preset. "bound-limited best" is the ratio the physical bound alone
     gives (the certified lower settling / RMSE, the disturbance bound) over the same baseline:
     where it already misses the target, no controller can meet the goal on this plant."""
-    rows = ["| goal | value | target | bound-limited best | met |", "|---|---|---|---|---|"]
+    rows: list[Goal] = []
 
     def g(sc: str, c: str, k: str, mod: str = FIT_ON) -> Any:
         return (runs.get((preset, sc, mod, c)) or {}).get(k)
@@ -350,8 +356,7 @@ def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> str:
             verdict = "NO: physically impossible (the bound alone is " + f(possible) + ")"
         else:
             verdict = "NO"
-        rows.append(f"| {name} | {f(val)} | {f(target)} | "
-                    f"{f(possible) if possible is not None else '—'} | {verdict} |")
+        rows.append((name, val, target, possible, verdict))
 
     nf = {round(x["bandwidth_hz"], 1): x for x in b.get("noise_floor", [])}.get(1.0)
     cases = [("step", FIT_ON, "step"), ("tracking", FIT_ON, "tracking"),
@@ -391,7 +396,7 @@ def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> str:
                 ratio(g("disturbance", BEST, "stability_mk", mod), nf["stability_pp_mk"]), 1.5)
     c = max((g(sc, BEST, "compute_p50_ms") or 0.0) for sc in SCENARIOS)
     add("compute p50 (ms), MPC (largest over the scenarios)", c, 2.0)
-    return "\n".join(rows)
+    return rows
 
 
 # (scenario, module, controllers, time window (s), error zoom (mK) or None for absolute Tc)

@@ -209,7 +209,7 @@ class MpcController(Controller):
         hmat[-1, -1] += self.terminal * s1 * s1
         grad[-1] += self.terminal * s1 * (tc + s0 - setpoint)
         lo, hi = -self.limit + self.offset, self.limit + self.offset
-        u, self.qp_iters = solve_box_qp(hmat, grad, lo, hi, np.clip(self.u_plan, lo, hi))
+        u, self.qp_iters = solve_box_qp(hmat, grad, lo, hi, self.u_plan)  # clips the warm start
         return u
 
     def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:

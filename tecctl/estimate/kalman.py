@@ -137,11 +137,12 @@ class _Estimator:
 
     def _adapt(self, innovation: float, innovation_var: float, dt: float) -> None:
         """Update the averaged NIS and the process-noise scale used by the next step."""
+        if self.q_boost == 1.0:  # a fixed Q
+            return
         self.nis_avg += (dt / (self.nis_tau_s + dt)) * (
             innovation * innovation / innovation_var - self.nis_avg)
-        if self.q_boost > 1.0:
-            ratio = self.nis_avg / self.nis_gate
-            self.q_scale = min(max(ratio * ratio, 1.0), self.q_boost**2)
+        ratio = self.nis_avg / self.nis_gate
+        self.q_scale = min(max(ratio * ratio, 1.0), self.q_boost**2)
 
     def _restart_adaptation(self) -> None:
         self.nis_avg, self.q_scale = 1.0, 1.0
