@@ -12,10 +12,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from tecctl.clock import Clock, MonotonicClock, VirtualClock
+from tecctl.driver import Driver, Limits, Sample
 from tecctl.errors import ConfigError
 from tecctl.plant.params import PlantParams, module_params, module_seed
 from tecctl.plant.threenode import ThreeNodePlant
-from tecctl_drivers.base import Driver, Limits, Sample
 
 
 class SimDriver(Driver):

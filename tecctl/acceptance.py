@@ -200,10 +200,9 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, serial: str | 
     from tecctl.control.controllers import SURROGATE_FF, make_controller
     from tecctl.control.loop import run_closed_loop
     from tecctl.control.scenarios import load_scenario
+    from tecctl.driver import Limits, get_driver_class
     from tecctl.surrogate.artifact import find_models
     from tecctl.surrogate.infer import load_predictor
-    from tecctl_drivers.base import Limits
-    from tecctl_drivers.registry import get_driver_class
 
     found = find_models(model_dir)
     name = cl.controller

@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from tecctl.driver import Driver, Sample
 from tecctl.log.writer import LogWriter
 from tecctl.profiles import Profile
-from tecctl_drivers.base import Driver, Sample
 
 ProgressFn = Callable[[int, Sample, float], None]
 

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from tecctl import driver as registry
 from tecctl.clock import VirtualClock
 from tecctl.errors import (
     DriverError,
@@ -29,7 +30,6 @@ from tecctl.errors import (
     LimitTrip,
     TecctlError,
 )
-from tecctl_drivers import registry
 from tecctl_drivers.base import Driver, Limits, Sample
 from tecctl_drivers.sim import SimDriver
 

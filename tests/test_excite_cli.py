@@ -11,9 +11,9 @@ import pytest
 from typer.testing import CliRunner, Result
 
 from tecctl.cli import app
+from tecctl.driver import Sample
 from tecctl.log import load_log
 from tecctl.log.writer import BASE_COLUMNS, TRUTH_COLUMNS
-from tecctl_drivers.base import Sample
 from tecctl_drivers.sim import SimDriver
 
 

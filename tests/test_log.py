@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from tecctl import __version__
+from tecctl.driver import Sample
 from tecctl.errors import ConfigError, LogError
 from tecctl.log import LogWriter, load_log
 from tecctl.log.writer import BASE_COLUMNS, LOG_FORMAT, TRUTH_COLUMNS
-from tecctl_drivers.base import Sample
 
 PERIOD = 0.1
 META = {"kind": "sweep", "module": "SN0001", "driver": "sim", "preset": "butterfly",

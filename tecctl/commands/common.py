@@ -73,7 +73,7 @@ def driver_options(cls: type[Any], given: dict[str, Any]) -> dict[str, Any]:
 
 def make_limits(current_limit: float, tc_min: float, tc_max: float) -> Any:
     """The safety limits from ``--current-limit/--tc-min/--tc-max``; bad values are a ConfigError."""
-    from tecctl_drivers.base import Limits
+    from tecctl.driver import Limits
 
     try:
         return Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)

@@ -122,8 +122,8 @@ def control(
     from tecctl.control.estimated import ESTIMATED_CONTROLLERS, with_estimator
     from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
     from tecctl.control.scenarios import load_scenario
+    from tecctl.driver import get_driver_class
     from tecctl.log.writer import LogWriter
-    from tecctl_drivers.registry import get_driver_class
 
     with error_edge():
         names = [c.strip() for c in compare.split(",")] if compare else [controller]

@@ -67,10 +67,10 @@ def excite(
     The log (meta.json + samples.csv) is written as samples arrive; an interrupted sweep keeps what
     it took and is marked incomplete.
     """
+    from tecctl.driver import get_driver_class
     from tecctl.log.writer import LogWriter
     from tecctl.profiles import load_profile
     from tecctl.sweep import run_sweep
-    from tecctl_drivers.registry import get_driver_class
 
     with error_edge():
         if duration is not None and duration <= 0:

@@ -9,7 +9,7 @@ from tecctl.commands.common import JsonOpt, out_console, print_json
 
 def drivers(json_out: JsonOpt = False) -> None:
     """List the registered drivers (built-in and from the `tecctl.drivers` entry points)."""
-    from tecctl_drivers.registry import available_drivers
+    from tecctl.driver import available_drivers
 
     d = available_drivers()
     if json_out:

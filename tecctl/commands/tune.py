@@ -63,8 +63,8 @@ def tune(
     """Identify the module by a relay or step test through the driver and derive PID gains by a
     documented rule (AMIGO or SIMC); `tecctl control -c autotuned-pid --gains FILE` uses them."""
     from tecctl.control.autotune import METHODS, autotune
+    from tecctl.driver import get_driver_class
     from tecctl.errors import ConfigError
-    from tecctl_drivers.registry import get_driver_class
 
     with error_edge():
         if method not in METHODS:

@@ -19,8 +19,8 @@ import numpy as np
 from tecctl.control.controllers import Controller
 from tecctl.control.metrics import compute_metrics
 from tecctl.control.scenarios import Scenario
+from tecctl.driver import Driver
 from tecctl.log.writer import LogWriter
-from tecctl_drivers.base import Driver
 
 CONTROL_COLUMNS = ["setpoint_c", "u_ff_a", "u_fb_a", "alpha_ff", "dist_a"]
 

@@ -10,8 +10,8 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from tecctl import __version__
+from tecctl.driver import Sample
 from tecctl.errors import ConfigError
-from tecctl_drivers.base import Sample
 
 BASE_COLUMNS = ["run", "t_s", "tc_c", "i_set_a", "i_meas_a"]
 TRUTH_COLUMNS = ["sim_tc_c", "sim_tm_c", "sim_th_c", "sim_q_w", "sim_dtc_dt_ks"]
