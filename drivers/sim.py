@@ -2,20 +2,19 @@
 
 It integrates the plant up to the clock's present time on every read, holding the last commanded
 current (zero-order hold, as a board's DAC does). With a virtual clock it runs as fast as the CPU
-allows; with the monotonic clock (``--realtime``) it follows wall time.
+allows; with the monotonic clock (``--realtime``) it follows wall time. The module itself — plant,
+fixed-step timeline, sensor noise — is :class:`tecctl.plant.module.SimulatedModule`, shared with
+the emulated boards.
 """
 
 from __future__ import annotations
 
 from typing import Any, ClassVar
 
-import numpy as np
-
 from tecctl.clock import Clock, MonotonicClock, VirtualClock
 from tecctl.driver import Driver, Limits, Sample
-from tecctl.errors import ConfigError
-from tecctl.plant.params import PlantParams, module_params, module_seed
-from tecctl.plant.threenode import ThreeNodePlant
+from tecctl.plant.module import build_module
+from tecctl.plant.params import PlantParams
 
 
 class SimDriver(Driver):
@@ -39,23 +38,20 @@ class SimDriver(Driver):
         if clock is None:
             clock = MonotonicClock() if realtime else VirtualClock()
         super().__init__(limits=limits, timeout=timeout, clock=clock)
-        try:
-            self.params = module_params(preset, module, spread)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+        self.sim = build_module(preset, module, spread=spread, dt=dt, noise_k=noise_k, seed=seed,
+                                t0=self.clock.now())
+        self.params = self.sim.params
+        self.plant = self.sim.plant
+        self.noise_k = self.sim.noise_k
         self.preset = preset if isinstance(preset, str) else "custom"
         self.module = module
-        self.plant = ThreeNodePlant(self.params, dt=dt)
-        self.noise_k = self.params.noise_k if noise_k is None else noise_k
-        self._rng = np.random.default_rng([seed, module_seed(module or "")])
-        self._t_plant = self.clock.now()
         self._output = False
         self._command = 0.0
         #: additive current disturbance (A) on top of the command, for disturbance scenarios
         self.current_disturbance = 0.0
 
     def _open_device(self) -> None:
-        self._t_plant = self.clock.now()
+        self.sim.resync(self.clock.now())
 
     def _close_device(self) -> None:
         pass
@@ -73,22 +69,18 @@ class SimDriver(Driver):
         return (self._command + self.current_disturbance) if self._output else 0.0
 
     def _advance(self) -> None:
-        now = self.clock.now()
-        n = round((now - self._t_plant) / self.plant.dt)
-        if n > 0:
-            self.plant.step(self.applied_current(), n * self.plant.dt)
-            self._t_plant += n * self.plant.dt
+        self.sim.advance(self.clock.now(), self.applied_current())
 
     def _read(self) -> Sample:
         self._advance()
-        s = self.plant.state
         i = self.applied_current()
-        tc_meas = s.tc + self.noise_k * float(self._rng.standard_normal())
+        tc_meas = self.sim.measure_tc()
+        s = self.sim.state
         return Sample(
-            t=self._t_plant, tc=tc_meas, current=i,
+            t=self.sim.t_plant, tc=tc_meas, current=i,
             extra={"t_sink": s.th},
             truth={"tc": s.tc, "tm": s.tm, "th": s.th, "q_load": self.plant.q_laser,
-                   "dtc_dt": self.plant.derivative(i)},
+                   "dtc_dt": self.sim.derivative(i)},
         )
 
     def start_run(self, initial_tc: float | None = None) -> None:
@@ -98,33 +90,29 @@ class SimDriver(Driver):
         self._advance()
         if initial_tc is not None:
             try:
-                self.settle_at(initial_tc)
+                self.sim.settle_at(initial_tc)
                 self._command = 0.0
-            except (RuntimeError, ValueError):
+            except ValueError:  # no current within the bracket holds it
                 self.plant.reset(initial_tc)
-        self._t_plant = self.clock.now()
+        self.sim.resync(self.clock.now())
 
     def settle_at(self, tc: float) -> float:
         """Put the module in the steady state that holds the cold side at ``tc`` °C and return
         the holding current (A). Simulator only: a board is pre-rolled by the loop instead."""
-        from tecctl.plant.threenode import PlantState, holding_current, steady_state
-
         self._advance()
-        i_hold = holding_current(self.params, tc, self.plant.q_laser, self.plant.t_amb)
-        self.plant.state = PlantState(*steady_state(self.params, i_hold, self.plant.q_laser,
-                                                    self.plant.t_amb))
+        i_hold = self.sim.settle_at(tc)
         self._command = i_hold
-        self._t_plant = self.clock.now()
+        self.sim.resync(self.clock.now())
         return i_hold
 
     def set_heat_load(self, watts: float) -> None:
         """Change the laser heat load (a bias-current step); a simulator-only disturbance."""
         self._advance()
-        self.plant.q_laser = watts
+        self.sim.set_heat_load(watts)
 
     def set_ambient(self, t_amb: float) -> None:
         self._advance()
-        self.plant.t_amb = t_amb
+        self.sim.set_ambient(t_amb)
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "preset": self.preset, "module": self.module,

@@ -34,7 +34,7 @@ import numpy as np
 from tecctl.control.controllers import Controller, Gains, HybridController, LagHistory, RateModel
 from tecctl.estimate.kalman import EkfEstimator, UkfEstimator, make_estimator
 from tecctl.plant.params import PlantParams
-from tecctl.plant.threenode import ThreeNodePlant, make_stepper, time_constants
+from tecctl.plant.threenode import make_stepper, rest_hidden, time_constants
 
 ESTIMATORS = ("ukf", "ekf")
 ESTIMATED_CONTROLLERS = ("ukf+ff+pid", "ekf+ff+pid")
@@ -44,13 +44,8 @@ Estimator = UkfEstimator | EkfEstimator
 
 def settled_hidden(params: PlantParams, tc: float, current: float) -> tuple[float, float]:
     """(Tm, Th) in equilibrium with the cold side at ``tc`` driven by ``current`` (the m and h
-    balances with Tc pinned, as :meth:`ThreeNodePlant.reset`): the loop starts settled."""
-    plant = ThreeNodePlant(params)
-    try:
-        plant.reset(tc, current)
-    except RuntimeError:
-        plant.reset(tc)
-    return plant.state.tm, plant.state.th
+    balances with Tc pinned, :func:`tecctl.plant.states.rest_hidden`): the loop starts settled."""
+    return rest_hidden(params, tc, current, fallback_to_rest=True)
 
 
 class StateEstimate:

@@ -5,7 +5,7 @@ varying heat-load disturbance on the cold node (a random walk added to the model
 which removes the steady-state offset a wrong heat load or ambient would leave. Measurement:
 ``Tc``. Input: the TEC current (A, positive heats the cold side) held over the last period.
 
-Both filters share the model (one RK4 step of :func:`tecctl.plant.threenode.make_rhs` per call,
+Both filters share the model (one RK4 step of :func:`tecctl.plant.dynamics.make_rk4` per call,
 on Python floats) and the noise model:
 
 * measurement noise ``meas_std_k`` = 2 mK (the simulator's sensor; never zero);
@@ -44,8 +44,9 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 from filterpy.kalman import unscented_transform as _ut
 
+from tecctl.plant.dynamics import make_rk4
 from tecctl.plant.params import PlantParams
-from tecctl.plant.threenode import make_rhs
+from tecctl.plant.states import rest_hidden
 
 DEFAULT_MEAS_STD_K = 0.002
 DEFAULT_Q_TEMP_K = (1e-3, 1e-3, 1e-3)  # K/sqrt(s)
@@ -57,32 +58,17 @@ Step4 = Callable[[float, float, float, float, float, float], tuple[float, float,
 
 
 def make_step4(p: PlantParams) -> Step4:
-    """``f(tc, tm, th, qd, current, dt) -> (tc, tm, th, qd)``: one RK4 step on floats."""
-    rhs = make_rhs(p)
+    """``f(tc, tm, th, qd, current, dt) -> (tc, tm, th, qd)``: one RK4 step of the plant
+    (:func:`tecctl.plant.dynamics.make_rk4`) with the disturbance ``qd`` added to the heat load;
+    the disturbance is a random walk, so it is carried unchanged."""
+    rk4 = make_rk4(p)
     q0, ta = float(p.q_laser), float(p.t_amb)
 
     def f(tc: float, tm: float, th: float, qd: float, i: float, dt: float
           ) -> tuple[float, float, float, float]:
-        q = q0 + qd
-        h2 = 0.5 * dt
-        a = rhs(tc, tm, th, i, q, ta)
-        b = rhs(tc + h2 * a[0], tm + h2 * a[1], th + h2 * a[2], i, q, ta)
-        c = rhs(tc + h2 * b[0], tm + h2 * b[1], th + h2 * b[2], i, q, ta)
-        d = rhs(tc + dt * c[0], tm + dt * c[1], th + dt * c[2], i, q, ta)
-        h6 = dt / 6.0
-        return (tc + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]),
-                tm + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
-                th + h6 * (a[2] + 2.0 * (b[2] + c[2]) + d[2]), qd)
+        return (*rk4(tc, tm, th, i, q0 + qd, ta, dt), qd)
 
     return f
-
-
-def rest_state(p: PlantParams, tc: float) -> tuple[float, float]:
-    """(Tm, Th) at rest with the cold side held at ``tc`` and no current."""
-    g_s = p.g_cm * p.g_mh / (p.g_cm + p.g_mh)
-    th = ((g_s + p.g_ch) * tc + p.g_ha * p.t_amb) / (g_s + p.g_ch + p.g_ha)
-    tm = (p.g_cm * tc + p.g_mh * th) / (p.g_cm + p.g_mh)
-    return float(tm), float(th)
 
 
 def _sym_pd(p: np.ndarray) -> np.ndarray:
@@ -148,7 +134,7 @@ class _Estimator:
         self.nis_avg, self.q_scale = 1.0, 1.0
 
     def _x0(self, tc: float, tm: float | None, th: float | None, q_dist: float) -> np.ndarray:
-        rm, rh = rest_state(self.params, tc)
+        rm, rh = rest_hidden(self.params, tc)
         return np.array([tc, rm if tm is None else tm, rh if th is None else th, q_dist])
 
     # interface implemented by the subclasses
