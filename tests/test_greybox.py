@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from tecctl.estimate.greybox import (
-    LOG_PARAMS,
+    GreyBoxProblem,
     GreyBoxResult,
+    Segment,
     choose_substeps,
     identify,
+    make_batch,
     select_segments,
     simulate_batch,
 )
@@ -64,15 +66,29 @@ def test_recovers_parameters(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
     assert res.param_errors is not None and "c_c_per_alpha" in res.param_errors
 
 
-def test_bounded_and_topology_kept(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
-    _, res = paper_fit
-    prior = get_preset("paper")
-    for name in LOG_PARAMS:
-        ratio = getattr(res.params, name) / getattr(prior, name)
-        assert 1 / 3 - 1e-9 <= ratio <= 3 + 1e-9
-    assert abs(res.params.t_amb - prior.t_amb) <= 5.0
-    assert res.params.junction == prior.junction
-    assert res.params.g_ca == prior.g_ca
+def test_solution_is_a_minimum_of_the_robust_cost(paper_fit: tuple[SweepLog, GreyBoxResult]
+                                                   ) -> None:
+    """The reported parameters are a (local) minimum of the fit's own objective, inside the
+    bounds: stepping any fitted coordinate by ±2 % (log) or ±20 mK (ambient) raises the soft_l1
+    cost. A solver stopped early, a wrong Jacobian or a parameter pinned at a bound fails this."""
+    log, res = paper_fit
+    assert res.fit["at_bounds"] == []
+    names = tuple(res.fit["x"])
+    problem = GreyBoxProblem(get_preset("paper"), make_batch(log.runs(), [
+        Segment(r, n) for r, n in res.fit["segments"]]), log.period, res.fit["substeps"], 2e-4,
+        0.5, names)
+    x = np.array([res.fit["x"][n] for n in names])
+
+    def cost(x: np.ndarray) -> float:
+        z = problem.residuals(x) ** 2 / 3.0**2  # soft_l1 with f_scale 3
+        return float(np.sum(2.0 * (np.sqrt(1.0 + z) - 1.0)))
+
+    c0 = cost(x)
+    for k, name in enumerate(names):
+        step = np.zeros(len(x))
+        step[k] = 0.02  # log units (2 %), or K for the ambient offset
+        assert cost(x + step) > c0 and cost(x - step) > c0, name
+    assert res.params.junction == get_preset("paper").junction
 
 
 def test_identifiability_flags_scale_symmetry(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
@@ -139,7 +155,7 @@ def test_decimated_simulation_matches_fine_plant(preset: str) -> None:
 def test_runs_start_settled_as_the_simulator_parks_them() -> None:
     """The initial hidden state of each simulated run is what SimDriver.start_run sets: the
     steady state of the holding current, or rest around a pinned Tc where none holds it."""
-    from tecctl.estimate.greybox import _settled_hidden
+    from tecctl.plant.states import start_hidden
     from tecctl_drivers.sim import SimDriver
 
     tcs = [16.0, 19.0, 25.0, 31.0, 36.0, 40.0]
@@ -149,6 +165,6 @@ def test_runs_start_settled_as_the_simulator_parks_them() -> None:
         for tc in tcs:
             drv.start_run(tc)
             want.append((drv.plant.state.tm, drv.plant.state.th))
-    tm, th = _settled_hidden(drv.params, np.array(tcs))
+    tm, th = start_hidden(drv.params, np.array(tcs))
     assert np.allclose(tm, [w[0] for w in want], atol=1e-6)
     assert np.allclose(th, [w[1] for w in want], atol=1e-6)

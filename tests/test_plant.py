@@ -463,3 +463,115 @@ def test_onenode_torch_matches_numpy() -> None:
                     torch.tensor(i[:10], dtype=torch.float32)).sum()
     out.backward()
     assert trainable.theta.grad is not None and torch.all(torch.isfinite(trainable.theta.grad))
+
+
+# ------------------------------------------------------------- equilibria and the shared module
+def _balances(p: PlantParams, tc: object, tm: object, th: object, current: object) -> np.ndarray:
+    """The three heat balances (W) at a state, from the plant's own right-hand side."""
+    from tecctl.plant.dynamics import make_rhs
+
+    d = make_rhs(p)(tc, tm, th, current, p.q_laser, p.t_amb)
+    return np.array([d[0] * p.c_c, d[1] * p.c_m, d[2] * p.c_h], dtype=float)
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("current", [0.0, 0.3, -0.6])
+def test_rest_state_is_a_fixed_point_of_the_hidden_balances(preset: str, current: float) -> None:
+    from tecctl.plant.states import rest_hidden
+
+    p = module_params(preset, "SN0003")
+    for tc in (12.0, 25.0, 41.0):
+        tm, th = rest_hidden(p, tc, current)
+        bal = _balances(p, tc, tm, th, current)
+        assert np.max(np.abs(bal[1:])) < 1e-9  # W: m and h settle; the pinned c node need not
+    # vectorised at rest: the same values element by element
+    tcs = np.array([12.0, 25.0, 41.0])
+    vec = np.array(rest_hidden(p, tcs))
+    one_by_one = np.array([rest_hidden(p, float(t)) for t in tcs]).T
+    assert np.allclose(vec, one_by_one, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_settled_state_is_a_fixed_point_of_all_three_balances(preset: str) -> None:
+    """The settled state holds Tc with every node in equilibrium under its holding current,
+    vectorised over cold-side temperatures and parameter sets at once, and its current is the
+    one :func:`holding_current` finds by a different route (bracketed root of the steady state)."""
+    from tecctl.plant.states import settled_state
+
+    p1, p2 = module_params(preset, "SN0001"), module_params(preset, "SN0002")
+    tcs = np.array([23.5, 25.0, 27.5])
+    both = dataclasses.replace(p1, **{k: np.array([[getattr(p1, k)], [getattr(p2, k)]])
+                                      for k in SPREAD_FIELDS})
+    s = settled_state(both, tcs)
+    assert s.current.shape == (2, 3) and bool(s.ok.all())
+    for row, p in enumerate((p1, p2)):
+        for col, tc in enumerate(tcs):
+            i, tm, th = s.current[row, col], s.tm[row, col], s.th[row, col]
+            assert np.max(np.abs(_balances(p, tc, tm, th, i))) < 1e-9
+            assert i == pytest.approx(holding_current(p, float(tc)), abs=1e-8)
+
+
+def test_settled_state_flags_a_temperature_no_current_holds() -> None:
+    from tecctl.plant.states import HOLD_BRACKET_A, settled_state
+
+    s = settled_state(get_preset("paper"), np.array([25.0, 150.0]))
+    assert bool(s.ok[0]) and not bool(s.ok[1])
+    assert HOLD_BRACKET_A[0] <= s.current[0] <= HOLD_BRACKET_A[1]
+
+
+def test_kalman_step_is_the_plant_step_with_the_disturbance_on_the_heat_load() -> None:
+    from tecctl.estimate.kalman import make_step4
+
+    p = module_params("butterfly", "SN0004")
+    qd, i, dt = 0.02, 0.4, 0.01
+    loaded = dataclasses.replace(p, q_laser=p.q_laser + qd)
+    want = make_stepper(loaded, dt)(24.0, 25.0, 26.0, i, loaded.q_laser, p.t_amb)
+    got = make_step4(p)(24.0, 25.0, 26.0, qd, i, dt)
+    assert got[:3] == want and got[3] == qd
+
+
+def _drive(read: object, command: object, clock: object, period: float, n: int) -> list[float]:
+    """Command a fixed current pattern once per ``period`` on a virtual clock; the readings."""
+    out = []
+    for k in range(n):
+        command(0.5 if (k // 20) % 2 else -0.4)  # type: ignore[operator]
+        clock.advance(period)  # type: ignore[attr-defined]
+        out.append(read())  # type: ignore[operator]
+    return out
+
+
+@pytest.mark.parametrize("period", [0.1, 0.015, 0.0333])
+def test_sim_driver_and_emulated_board_run_the_same_module(period: float) -> None:
+    """Same preset, serial, seed and commands: the ``sim`` driver and an emulated board give the
+    same readings, noise included — also for a period that is not a multiple of the 10 ms step
+    (where truncating the step count instead of rounding it made the board lag)."""
+    from tecctl.clock import VirtualClock
+    from tecctl_drivers.emulators.board import PlantBoard
+    from tecctl_drivers.sim import SimDriver
+
+    c1, c2 = VirtualClock(), VirtualClock()
+    drv = SimDriver(preset="paper", module="SN0002", seed=5, clock=c1)
+    board = PlantBoard(preset="paper", module="SN0002", seed=5, clock=c2, watchdog_s=0)
+    with drv:
+        drv.enable_output()
+        via_driver = _drive(lambda: drv.read().tc, drv.set_current, c1, period, 120)
+    board.set_output(True)
+    via_board = _drive(board.cold_side, board.set_command, c2, period, 120)
+    assert via_driver == via_board
+    # and the plant kept pace with the clock: never more than half a step behind or ahead
+    assert abs(board.sim.t_plant - c2.now()) <= 0.5 * board.sim.dt + 1e-12
+
+
+def test_module_timeline_rounds_a_float_period_to_whole_steps() -> None:
+    """100 reads 0.1 s apart (a float period: 0.1 / 0.01 is not exactly 10) advance the plant
+    exactly 1000 steps, as one 10 s step would."""
+    from tecctl.plant.module import build_module
+
+    a, b = build_module("paper", None), build_module("paper", None)
+    now = 0.0
+    for _ in range(100):
+        now += 0.1
+        a.advance(now, 0.3)
+    b.plant.step(0.3, 1000 * b.dt)
+    assert a.plant.time == pytest.approx(10.0, abs=1e-9)
+    assert a.state.tc == pytest.approx(b.state.tc, abs=1e-12)

@@ -30,12 +30,9 @@ import logging
 import re
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from tecctl.clock import Clock, MonotonicClock
 from tecctl.errors import ConfigError
-from tecctl.plant.params import module_params, module_seed
-from tecctl.plant.threenode import ThreeNodePlant
+from tecctl.plant.module import build_module
 
 log = logging.getLogger(__name__)
 
@@ -148,15 +145,13 @@ class PlantBoard:
     def __init__(self, preset: str = "paper", module: str | None = None, seed: int = 0,
                  clock: Clock | None = None, watchdog_s: float = 1.0, hw_limit_a: float = 4.0,
                  noise: bool = True, dt: float = 0.01) -> None:
-        try:
-            self.params = module_params(preset, module)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
         self.preset, self.module = preset, module
         self.clock: Clock = clock or MonotonicClock()
-        self.plant = ThreeNodePlant(self.params, dt=dt)
-        self.noise_k = self.params.noise_k if noise else 0.0
-        self._rng = np.random.default_rng([seed, module_seed(module or "")])
+        self.sim = build_module(preset, module, dt=dt, noise_k=None if noise else 0.0, seed=seed,
+                                t0=self.clock.now())
+        self.params = self.sim.params
+        self.plant = self.sim.plant
+        self.noise_k = self.sim.noise_k
         self.watchdog_s = watchdog_s
         self.hw_limit_a = hw_limit_a
         self.limit_a = hw_limit_a
@@ -164,16 +159,13 @@ class PlantBoard:
         self.output_on = False
         self.sensor_fault: str | None = None
         self.watchdog_trips = 0
-        self._t_plant = self.clock.now()
-        self._last_host = self._t_plant
+        self._last_host = self.sim.t_plant
 
     # -- plant -------------------------------------------------------------------------------
     def advance(self) -> None:
-        now = self.clock.now()
-        n = int((now - self._t_plant) / self.plant.dt)
-        if n > 0:
-            self.plant.step(self.applied_current(), n * self.plant.dt)
-            self._t_plant += n * self.plant.dt
+        """Integrate the plant up to the clock's present time (the module's fixed-step timeline,
+        shared with the ``sim`` driver: :meth:`SimulatedModule.advance`)."""
+        self.sim.advance(self.clock.now(), self.applied_current())
 
     def applied_current(self) -> float:
         if not self.output_on:
@@ -200,7 +192,7 @@ class PlantBoard:
             return float("nan")
         if self.sensor_fault == "range":
             return OUT_OF_RANGE_C
-        return self.plant.state.tc + self.noise_k * float(self._rng.standard_normal())
+        return self.sim.measure_tc()
 
     def sink(self) -> float:
         self.advance()
@@ -209,10 +201,7 @@ class PlantBoard:
     def voltage(self) -> float:
         """Terminal voltage: I R + Seebeck EMF across the module."""
         self.advance()
-        s, p = self.plant.state, self.params
-        i = self.applied_current()
-        tj = s.tc if p.junction == "c" else s.tm
-        return float(i * p.resistance(s.th) + p.alpha(s.th) * (s.th - tj))
+        return self.sim.voltage(self.applied_current())
 
     # -- host activity and the watchdog --------------------------------------------------------
     def host_seen(self) -> None:

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from tecctl.plant.params import PlantParams
 from tecctl.plant.dynamics import make_rhs
+from tecctl.plant.params import PlantParams
 
 #: the current range searched for a holding current (A); beyond it a run starts at rest
 HOLD_BRACKET_A = (-1.5, 0.5)
