@@ -27,9 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from tecctl.control.autotune import TuneResult, tune_on_sim
-from tecctl.control.controllers import make_controller
+from tecctl.commands.control import tune_on_driver
+from tecctl.control.autotune import TuneResult
+from tecctl.control.build import build_controller
 from tecctl.control.loop import run_closed_loop
+from tecctl.control.registry import ControllerResources, NoiseOptions
 from tecctl.control.scenarios import Disturbance, Scenario, load_scenario
 from tecctl.plant.params import module_params
 from tecctl_drivers.sim import SimDriver
@@ -40,7 +42,7 @@ CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-fixed-q", "mpc-oracle", "pinn
                "ukf+ff+pid")
 ROBUST = ("autotuned-pid", "mpc", "mpc-fixed-q")
 # ablation: the same MPC with the estimators' default fixed process noise (no adaptation)
-FIXED_Q = {"q_dist_w": 3e-3, "q_boost": 1.0}
+FIXED_Q = NoiseOptions(q_dist_w=3e-3, q_boost=1.0)
 BEST = "mpc"
 FIT_ON, RUN_ON = "SN0001", "SN0002"
 
@@ -68,11 +70,11 @@ def run_all(args: argparse.Namespace) -> None:
         if tune_path.is_file():
             tuning = TuneResult.load(tune_path)
         else:
-            tuning = tune_on_sim(preset, FIT_ON)
+            tuning = tune_on_driver(SimDriver(preset=preset, module=FIT_ON, seed=0), preset,
+                                    FIT_ON)
             tuning.save(tune_path)
-        models: dict[str, Any] = {"pinn": load_predictor(mdir / "pinn"),
-                                  "greybox": load_greybox(mdir), "autotune": tuning,
-                                  "oracle": module_params(preset, FIT_ON)}
+        resources = ControllerResources(surrogates={"pinn": load_predictor(mdir / "pinn")},
+                                        greybox=load_greybox(mdir).params, tuning=tuning)
         jobs: list[tuple[str, str, Scenario]] = []
         for sc in SCENARIOS:
             jobs += [(c, FIT_ON, load_scenario(sc)) for c in CONTROLLERS]
@@ -84,15 +86,14 @@ def run_all(args: argparse.Namespace) -> None:
             path = runs / f"{key}.json"
             if path.is_file():
                 continue
-            if module != FIT_ON:
-                models["oracle"] = module_params(preset, module)
-            else:
-                models["oracle"] = module_params(preset, FIT_ON)
+            resources.oracle = module_params(preset, module)
             if name == "mpc-fixed-q":
-                ctrl = make_controller("mpc", {**models, "estimator_options": FIXED_Q})
+                resources.noise = FIXED_Q
+                ctrl = build_controller("mpc", resources)
                 ctrl.name = name
+                resources.noise = NoiseOptions()
             else:
-                ctrl = make_controller(name, models)
+                ctrl = build_controller(name, resources)
             t0 = time.perf_counter()
             with SimDriver(preset=preset, module=module, seed=0) as drv:
                 res = run_closed_loop(drv, ctrl, scen)

@@ -21,9 +21,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tecctl.control.controllers import make_controller
+from tecctl.control.build import build_controller
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.plots import plot_runs
+from tecctl.control.registry import ControllerResources, NoiseOptions
 from tecctl.control.scenarios import load_scenario
 from tecctl.surrogate.infer import load_predictor
 from tecctl_drivers.sim import SimDriver
@@ -91,21 +92,22 @@ def main() -> None:
         run([*tecctl, "fit", str(log_dir), "--budget", args.budget, "--model", "both", "--out",
              str(models_dir), "--force", "--json"])
         timings["fit_s"] = time.perf_counter() - t0
-    models: dict[str, Any] = {k: load_predictor(models_dir / k) for k in ("pinn", "nn")}
-    fit_meta = {k: m.meta.get("metrics", {}) for k, m in models.items()}
+    resources = ControllerResources(
+        surrogates={k: load_predictor(models_dir / k) for k in ("pinn", "nn")})
+    fit_meta = {k: m.meta.get("metrics", {}) for k, m in resources.surrogates.items()}
     try:
         from tecctl.surrogate.artifact import load_greybox
 
         gb = load_greybox(models_dir)
-        models["greybox"] = gb
-        models["estimator_options"] = {"meas_std_k": 0.002, "q_dist_w": 3e-3}
+        resources.greybox = gb.params
+        resources.noise = NoiseOptions(meas_std_k=0.002, q_dist_w=3e-3)
         fit_meta["greybox"] = {"validation_rmse_mk": gb.validation_rmse_mk,
                                "fraction_used": gb.fraction_used}
     except Exception as exc:  # no grey-box in the artifact: the estimator rows are skipped
         print(f"no grey-box model ({exc}); skipping {', '.join(ESTIMATED)}", flush=True)
 
     names = [c.strip() for c in args.controllers.split(",")
-             if c.strip() not in ESTIMATED or "greybox" in models]
+             if c.strip() not in ESTIMATED or resources.greybox is not None]
     results: dict[str, dict[str, dict[str, float]]] = {}
     for scen_name in SCENARIOS:
         scen = load_scenario(scen_name)
@@ -113,7 +115,7 @@ def main() -> None:
         results[scen_name] = {}
         for name in names:
             drv = SimDriver(preset="paper", module=args.module, seed=args.seed)
-            ctrl = make_controller(name, models)
+            ctrl = build_controller(name, resources)
             t0 = time.perf_counter()
             with drv:
                 res = run_closed_loop(drv, ctrl, scen)

@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tecctl.commands.control import load_estimator_model, load_models
-from tecctl.control.controllers import make_controller
+from tecctl.control.build import build_controller
 from tecctl.control.loop import run_closed_loop
+from tecctl.control.registry import requirements
+from tecctl.control.resources import load_model_resources
 from tecctl.control.scenarios import load_scenario
 from tecctl_drivers.sim import SimDriver
 
@@ -45,16 +46,15 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     names = args.controllers.split(",")
-    models = load_models(args.model, {n.split("+")[0] for n in names
-                                      if n in ("pinn+pid", "nn+pid")})
-    models.update(load_estimator_model(args.model, None, 2.0))  # each controller's own noise defaults
+    # each controller's own noise defaults
+    resources = load_model_resources(requirements(names), args.model)
     all_comp: dict[str, list[np.ndarray]] = {n: [] for n in names}
     print(f"| scenario | controller | {' | '.join(COLS)} | compute p50 (ms) | p99 (ms) | wall (s) |")
     print("|" + "---|" * (len(COLS) + 5))
     for sc_name in args.scenarios.split(","):
         sc = load_scenario(sc_name)
         for name in names:
-            ctrl = make_controller(name, models, dt=0.01)
+            ctrl = build_controller(name, resources)
             drv = SimDriver(preset=args.preset, module=args.module, seed=args.seed)
             t0 = time.perf_counter()
             with drv:

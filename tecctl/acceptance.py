@@ -197,28 +197,40 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, serial: str | 
                       ) -> tuple[dict[str, Any], str | None]:
     """Run ``cl.controller`` on ``cl.scenario`` against ``sim`` (module ``serial``) with the
     models in ``model_dir``; the scored metrics (and the written plot's path)."""
-    from tecctl.control.controllers import SURROGATE_FF, make_controller
+    from tecctl.control.build import build_controller
     from tecctl.control.loop import run_closed_loop
+    from tecctl.control.registry import (
+        GREYBOX,
+        ORACLE,
+        SURROGATE_VARIANTS,
+        describe_need,
+        requirements,
+    )
+    from tecctl.control.resources import load_model_resources
     from tecctl.control.scenarios import load_scenario
+    from tecctl.plant.params import module_params
     from tecctl.surrogate.artifact import find_models
-    from tecctl.surrogate.infer import load_predictor
     from tecctl_drivers.base import Limits
     from tecctl_drivers.registry import get_driver_class
 
     found = find_models(model_dir)
     name = cl.controller
     if name == "surrogate+pid":  # whichever surrogate the fit made, the paper's PINN first
-        pick = next((k for k in ("pinn", *SURROGATE_FF) if k in found), None)
+        pick = next((k for k in ("pinn", *SURROGATE_VARIANTS) if k in found), None)
         if pick is None:
             raise ConfigError("surrogate+pid needs a surrogate model; the fit made none")
         name = f"{pick}+pid"
-    needs = {name[:-4]} & set(SURROGATE_FF) if name.endswith("+pid") else set()
-    missing = needs - set(found)
+    needs = requirements([name])
+    missing = {n for n in needs if n.startswith("surrogate:") and n.split(":", 1)[1] not in found}
     if missing:
-        raise ConfigError(f"{cl.controller} needs a {'/'.join(sorted(missing))} model; the fit "
-                          "made none")
-    models = {k: load_predictor(found[k]) for k in needs}
-    ctrl = make_controller(name, models)
+        raise ConfigError(f"{cl.controller} needs {'; '.join(map(describe_need, sorted(missing)))}"
+                          "; the fit made none")
+    # what the model directory holds; the oracle is the twin's own module (a sim run)
+    resources = load_model_resources(needs & ({GREYBOX} | {f"surrogate:{k}" for k in found}),
+                                     Path(model_dir))
+    if ORACLE in needs:
+        resources.oracle = module_params(preset or "paper", serial)
+    ctrl = build_controller(name, resources)  # a need no one provided (gains): ConfigError, skipped
     scen = load_scenario(cl.scenario)
     drv = get_driver_class("sim")(limits=Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0),
                                   preset=preset or "paper", module=serial, seed=cl.seed)

@@ -62,8 +62,9 @@ def control(
     controller: Annotated[str, typer.Option("--controller", "-c",
                                             help="mpc (default: tecctl's best, see "
                                                  "benchmarks/reports/baselines.md), pid, is-pid, "
-                                                 "nn+pid, pinn+pid, ukf+ff+pid, ekf+ff+pid, "
-                                                 "autotuned-pid or mpc-oracle (sim).")] = "mpc",
+                                                 "<surrogate>+pid (pinn, nn, physfeat, arxk, arx, "
+                                                 "ridge), ukf+ff+pid, ekf+ff+pid, autotuned-pid "
+                                                 "or mpc-oracle (sim).")] = "mpc",
     scenario: Annotated[str, typer.Option("--scenario", "-s",
                                           help="step, tracking, disturbance, … or a TOML path.")
                         ] = "step",
@@ -73,8 +74,9 @@ def control(
     compare: Annotated[str | None, typer.Option(
         help="Comma-separated controllers run on the same plant, side by side.")] = None,
     estimator: Annotated[str | None, typer.Option(
-        help="ukf or ekf: run the other controllers (pid, pinn+pid, …) on the estimator's "
-             "filtered Tc (rows 'NAME+ukf'); ukf+ff+pid / ekf+ff+pid carry their own. Needs "
+        help="ukf or ekf: run the controllers (pid, pinn+pid, …) on the estimator's "
+             "filtered Tc (rows 'NAME+ukf'); mpc filters with it instead of its own EKF (one "
+             "filter, row 'mpc+ukf'); ukf+ff+pid / ekf+ff+pid take only their own kind. Needs "
              "--model with a grey-box model.")] = None,
     meas_noise_mk: Annotated[float, typer.Option(
         help="Estimator measurement noise (mK, 1 sigma); default the sim sensor's 2 mK.")] = 2.0,
@@ -111,16 +113,16 @@ def control(
     json_out: JsonOpt = False,
     gains: Annotated[Path | None, typer.Option(
         help="autotuned-pid: gains file from `tecctl tune` (on sim, without it the module is "
-             "tuned first).")] = None,
+             "tuned first, on the same driver and options as the run).")] = None,
 ) -> None:
     """Run a controller in closed loop at 100 Hz against the simulator or a board, and measure it.
 
     Metrics (see README): steady-state error, settling time (±10 mK and 2 % bands), RMSE,
     stability (peak-to-peak), overshoot, peak disturbance deviation and recovery time.
     """
-    from tecctl.control.controllers import SURROGATE_FF, make_controller
-    from tecctl.control.estimated import ESTIMATED_CONTROLLERS, with_estimator
+    from tecctl.control.build import build_controller
     from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
+    from tecctl.control.plantcontrols import require_plant_controls
     from tecctl.control.scenarios import load_scenario
     from tecctl.log.writer import LogWriter
     from tecctl_drivers.registry import get_driver_class
@@ -133,22 +135,20 @@ def control(
         from tecctl.db import artifact_sha256, open_db, try_record
 
         record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
-        needs = {n[:-4] for n in names if n.endswith("+pid") and n[:-4] in SURROGATE_FF}
-        models = load_models(model, needs) if needs else {}
-        if estimator is not None or any(n in ESTIMATED_CONTROLLERS for n in names):
-            models.update(load_estimator_model(model, estimator, meas_noise_mk, q_dist, q_boost))
-        if "mpc" in names and "greybox" not in models:
-            models.update(load_estimator_model(model, None, meas_noise_mk, q_dist, q_boost))
-        models.update(load_baseline_models(names, gains, cls.simulated, preset, module, seed))
+
+        def make_driver() -> Any:
+            return build_driver(cls, limits, preset=preset, module=module, seed=seed,
+                                realtime=realtime, port=port, address=address, baud=baud,
+                                interface=interface, channel=channel, timeout=timeout)
+
+        require_plant_controls(scen, make_driver())  # before anything runs or is tuned
+        resources = controller_resources(names, model, estimator, meas_noise_mk, q_dist, q_boost,
+                                         gains, cls.simulated, preset, module, make_driver)
         results: dict[str, Any] = {}
         for name in names:
-            ctrl = make_controller(name, models)
-            if estimator is not None:
-                ctrl = with_estimator(ctrl, estimator, models)
+            ctrl = build_controller(name, resources)
             label = ctrl.name  # with --estimator: NAME+ukf
-            drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
-                               realtime=realtime, port=port, address=address, baud=baud,
-                               interface=interface, channel=channel, timeout=timeout)
+            drv = make_driver()
             writer = None
             if log is not None:
                 path = log / label.replace("+", "_") if len(names) > 1 else log
@@ -205,8 +205,7 @@ def control(
             plot_runs(results, f"{scen.name} on {driver} {module or preset}", plot)
         if json_out:
             print_json({"scenario": scen.name, "driver": driver, "module": module,
-                        "controllers": rows, **({"estimator": models["estimator_options"]}
-                                               if "estimator_options" in models else {})})
+                        "controllers": rows, **estimator_json(resources)})
         else:
             out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
             worst = max(results.values(), key=lambda r: r.timing()["jitter_p99_ms"]).timing()
@@ -221,76 +220,52 @@ def control(
                                   f"{'; '.join(est)}[/]")
 
 
-def load_models(model: Path | None, needs: set[str]) -> dict[str, Any]:
-    """Find the PINN and/or NN artifacts a hybrid controller needs."""
-    if model is None:
-        raise ConfigError(f"controllers with feedforward need --model (a `tecctl fit` output); "
-                          f"missing: {', '.join(sorted(needs))}")
-    from tecctl.surrogate.infer import load_predictor
-
-    out: dict[str, Any] = {}
-    for key in needs:
-        candidates = [model / key, model]
-        for c in candidates:
-            if (c / "meta.json").is_file():
-                p = load_predictor(c)
-                if p.variant == key:
-                    out[key] = p
-                    break
-        if key not in out:
-            raise ConfigError(f"no {key.upper()} model found in {model} (looked in {model}/{key} "
-                              f"and {model}); fit one with `tecctl fit … --model both`")
-    return out
+def estimator_json(resources: Any) -> dict[str, Any]:
+    """The estimator settings of a run that used one (the ``--json`` "estimator" entry)."""
+    if resources.greybox is None:
+        return {}
+    return {"estimator": resources.noise.kwargs()}
 
 
-def load_estimator_model(model: Path | None, estimator: str | None, meas_noise_mk: float,
-                         q_dist: float | None = None, q_boost: float | None = None
-                         ) -> dict[str, Any]:
-    """The grey-box model and the estimator's noise settings, as ``make_controller`` takes them."""
-    from tecctl.control.estimated import ESTIMATORS
+def controller_resources(names: list[str], model: Path | None, estimator: str | None,
+                         meas_noise_mk: float, q_dist: float | None, q_boost: float | None,
+                         gains: Path | None, simulated: bool, preset: str, module: str | None,
+                         make_driver: Any) -> Any:
+    """What the registry says ``names`` need: from the model directory, ``--gains`` (on sim
+    without it, a relay tune on the run's own driver and options) and, on sim, the oracle."""
+    from tecctl.control.registry import GAINS, ORACLE, requirements
+    from tecctl.control.resources import load_model_resources, noise_options
 
-    if estimator is not None and estimator not in ESTIMATORS:
-        raise ConfigError(f"--estimator {estimator!r}: choose one of {', '.join(ESTIMATORS)}")
-    if model is None:
-        raise ConfigError("this controller (mpc, the default, and the *+ff+pid / --estimator "
-                          "ones) needs --model DIR: a `tecctl fit` output with its identified "
-                          "three-node model; the paper's `-c pid` needs none")
-    if not meas_noise_mk > 0:
-        raise ConfigError("--meas-noise-mk must be > 0")
-    opts: dict[str, float] = {"meas_std_k": 1e-3 * meas_noise_mk}
-    if q_dist is not None:
-        if not q_dist >= 0:
-            raise ConfigError("--q-dist must be >= 0")
-        opts["q_dist_w"] = q_dist
-    if q_boost is not None:
-        if not q_boost >= 1:
-            raise ConfigError("--q-boost must be >= 1 (1 = a fixed process noise)")
-        opts["q_boost"] = q_boost
-    from tecctl.surrogate.artifact import load_greybox
-
-    return {"greybox": load_greybox(model), "estimator_options": opts}
-
-
-def load_baseline_models(names: list[str], gains: Path | None, simulated: bool, preset: str,
-                         module: str | None, seed: int) -> dict[str, Any]:
-    """``autotuned-pid``'s tuning (``--gains``, or on sim a fresh relay tune of the same module)
-    and ``mpc-oracle``'s true module parameters (sim only)."""
-    out: dict[str, Any] = {}
-    if "autotuned-pid" in names:
-        from tecctl.control.autotune import TuneResult, tune_on_sim
+    needs = requirements(names, estimator)
+    res = load_model_resources(needs, model, estimator,
+                               noise_options(meas_noise_mk, q_dist, q_boost))
+    if GAINS in needs:
+        from tecctl.control.autotune import TuneResult
 
         if gains is not None:
-            out["autotune"] = TuneResult.load(gains)
+            res.tuning = TuneResult.load(gains)
         elif simulated:
             err_console.print(f"[dim]autotuned-pid: no --gains; running the relay test on sim "
                               f"{module or preset} first (AMIGO)[/]")
-            out["autotune"] = tune_on_sim(preset, module, seed=seed)
+            res.tuning = tune_on_driver(make_driver(), preset, module)
         else:
             raise ConfigError("autotuned-pid needs --gains FILE (run `tecctl tune` on the board)")
-    if "mpc-oracle" in names:
+    if ORACLE in needs:
         if not simulated:
             raise ConfigError("mpc-oracle uses the simulator's true module parameters; sim only")
         from tecctl.plant.params import module_params
 
-        out["oracle"] = module_params(preset, module)
-    return out
+        res.oracle = module_params(preset, module)
+    return res
+
+
+def tune_on_driver(drv: Any, preset: str | None, module: str | None, method: str = "relay",
+                   rule: str = "amigo", setpoint: float = 25.0) -> Any:
+    """Autotune on ``drv`` (not yet open; opened and closed here, output off on every way out)."""
+    from tecctl.control.autotune import autotune
+
+    with drv:
+        res = autotune(drv, method, rule, setpoint)
+    res.test["module"] = module
+    res.test["preset"] = preset
+    return res

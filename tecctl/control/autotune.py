@@ -40,91 +40,30 @@ The tuning is stored as JSON (:class:`TuneResult`): the gains and everything tha
 from __future__ import annotations
 
 import itertools
-import json
 import math
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tecctl.control.controllers import Controller
 from tecctl.control.pid import PID
+from tecctl.control.plantcontrols import PlantControls
+from tecctl.control.registry import GAINS, ControllerResources, ControllerSpec, register
+from tecctl.control.tuning import Fopdt, TuneResult
 from tecctl.errors import ConfigError
+from tecctl_drivers.base import Driver
 
 METHODS = ("relay", "step")
 RULES = ("amigo", "simc")
 DERIVATIVE_N = 10.0
 
 
-def driver_period(driver: Any, default: float = 0.01) -> float:
-    """The driver's sample period (s): its ``period`` / ``dt`` attribute, the simulator's plant
-    period, or ``default`` (a board polled at the 100 Hz control rate)."""
-    for attr in ("period", "dt"):
-        v = getattr(driver, attr, None)
-        if isinstance(v, (int, float)) and v > 0:
-            return float(v)
-    plant = getattr(driver, "plant", None)
-    v = getattr(plant, "dt", None)
-    if isinstance(v, (int, float)) and v > 0:
-        return float(v)
+def driver_period(driver: object, default: float = 0.01) -> float:
+    """The driver's sample period (s): a simulated plant's integration period, else ``default``
+    (a board polled at the 100 Hz control rate)."""
+    if isinstance(driver, PlantControls):
+        return float(driver.plant.dt)
     return default
-
-
-@dataclass
-class Fopdt:
-    """First order plus dead time: K e^{−Ls} / (1 + T s); K in K/A, T and L in s."""
-
-    gain_k_per_a: float
-    tau_s: float
-    delay_s: float
-
-
-@dataclass
-class TuneResult:
-    method: str
-    rule: str
-    kp: float
-    ki: float
-    kd: float
-    setpoint_weight: float
-    derivative_tau_s: float
-    tracking_time_s: float
-    fopdt: Fopdt
-    test: dict[str, Any] = field(default_factory=dict)
-    limit_a: float = 1.5
-
-    def make_pid(self) -> PID:
-        """The feedback PID (unit setpoint weight: the rule's weight b is applied by
-        :class:`AutotunedPid` as the equivalent setpoint prefilter)."""
-        return PID(self.kp, self.ki, self.kd, limit_a=self.limit_a,
-                   derivative_tau_s=self.derivative_tau_s, tracking_time_s=self.tracking_time_s,
-                   setpoint_weight=1.0)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TuneResult:
-        d = dict(d)
-        d["fopdt"] = Fopdt(**d["fopdt"])
-        return cls(**d)
-
-    def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps({"kind": "tecctl-autotune", **self.to_dict()}, indent=2)
-                              + "\n")
-
-    @classmethod
-    def load(cls, path: str | Path) -> TuneResult:
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{path}: cannot read the gains file ({exc})") from None
-        d.pop("kind", None)
-        try:
-            return cls.from_dict(d)
-        except (KeyError, TypeError) as exc:
-            raise ConfigError(f"{path}: not a `tecctl tune` gains file ({exc})") from None
 
 
 # -- rules -----------------------------------------------------------------------------------
@@ -167,13 +106,12 @@ def fopdt_from_relay(gain: float, amplitude_k: float, relay_a: float, hysteresis
 
 
 # -- tests on a driver -----------------------------------------------------------------------
-def _hold(driver: Any, setpoint: float, dt: float, preroll_s: float) -> float:
+def _hold(driver: Driver, setpoint: float, dt: float, preroll_s: float) -> float:
     """Bring the module to ``setpoint`` and return the bias current that holds it: the
     simulator's settle, or, on a board, a gentle PI for ``preroll_s`` seconds (mean current over
     its last quarter)."""
-    settle = getattr(driver, "settle_at", None)
-    if settle is not None:
-        u0 = float(settle(setpoint))
+    if isinstance(driver, PlantControls):  # a simulated plant settles; a board is pre-rolled
+        u0 = float(driver.settle_at(setpoint))
         driver.enable_output()
         driver.set_current(u0)
         return u0
@@ -339,19 +277,6 @@ def autotune(driver: Any, method: str = "relay", rule: str = "amigo", setpoint: 
                       limit_a=float(driver.limits.current_a))
 
 
-def tune_on_sim(preset: str, module: str | None, method: str = "relay", rule: str = "amigo",
-                setpoint: float = 25.0, seed: int = 0) -> TuneResult:
-    """Convenience: autotune a simulated module (what ``tecctl control -c autotuned-pid``
-    does on ``sim`` without ``--gains``)."""
-    from tecctl_drivers.sim import SimDriver
-
-    with SimDriver(preset=preset, module=module, seed=seed) as drv:
-        res = autotune(drv, method, rule, setpoint)
-    res.test["module"] = module
-    res.test["preset"] = preset
-    return res
-
-
 class AutotunedPid(Controller):
     """The PID with autotuned gains, back-calculation anti-windup, derivative filter and the
     rule's setpoint weight b.
@@ -384,3 +309,13 @@ class AutotunedPid(Controller):
         u = float(self.pid.update(r_w, measurement, dt))
         self.last = {"u_fb": u, "u_ff": 0.0, "alpha_ff": 0.0}
         return u
+
+
+def _build_autotuned(res: ControllerResources, _state: object) -> Controller:
+    assert res.tuning is not None  # the registry checks GAINS
+    return AutotunedPid(res.tuning)
+
+
+register(ControllerSpec("autotuned-pid", frozenset({GAINS}), _build_autotuned,
+                        "the PID a commercial TEC controller gives itself: relay test + AMIGO "
+                        "(tecctl tune)"))

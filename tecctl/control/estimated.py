@@ -11,8 +11,12 @@
     equals the trajectory's desired rate.
 
 ``pid+ukf``, ``pinn+pid+ukf``, … (:class:`FilteredController`, ``tecctl control --estimator``)
-    Any other controller with its measurement replaced by the estimator's filtered Tc (for
-    ``pinn+pid`` / ``nn+pid`` the surrogate's lag inputs come from the filtered Tc too).
+    Any controller without an estimator of its own, with its measurement replaced by the
+    estimator's filtered Tc (for ``pinn+pid`` / ``nn+pid`` the surrogate's lag inputs come from
+    the filtered Tc too).
+
+Neither builds its estimator: a :class:`StateEstimate` is built beside the controller
+(:func:`tecctl.control.registry.build_controller`) and handed to it, so a loop has one filter.
 
 Both need the grey-box model that ``tecctl fit`` stores in the artifact
 (:func:`tecctl.surrogate.artifact.load_greybox`). Diagnostics per cycle in ``.last``:
@@ -31,13 +35,21 @@ from typing import Any
 
 import numpy as np
 
-from tecctl.control.controllers import Controller, Gains, HybridController, LagHistory, RateModel
+from tecctl.control.controllers import Controller, Gains
+from tecctl.control.hybrid import HybridController, LagHistory, RateModel
+from tecctl.control.registry import (
+    ESTIMATORS,
+    GREYBOX,
+    ControllerResources,
+    ControllerSpec,
+    StateEstimator,
+    register,
+)
 from tecctl.estimate.kalman import EkfEstimator, UkfEstimator, make_estimator
 from tecctl.plant.params import PlantParams
 from tecctl.plant.threenode import ThreeNodePlant, make_stepper, time_constants
 
-ESTIMATORS = ("ukf", "ekf")
-ESTIMATED_CONTROLLERS = ("ukf+ff+pid", "ekf+ff+pid")
+ESTIMATED_CONTROLLERS = tuple(f"{kind}+ff+pid" for kind in ESTIMATORS)
 
 Estimator = UkfEstimator | EkfEstimator
 
@@ -69,6 +81,11 @@ class StateEstimate:
         """Filter this cycle's measurement; returns the filtered Tc."""
         return float(self.est.step(measurement, current, dt)[0])
 
+    @property
+    def x(self) -> np.ndarray:
+        """The posterior (Tc, Tm, Th in °C, q_dist in W), shape (4,)."""
+        return self.est.x
+
     def diagnostics(self) -> dict[str, float]:
         x = self.est.x
         return {"tc_est": float(x[0]), "tm_est": float(x[1]), "th_est": float(x[2]),
@@ -89,7 +106,7 @@ class GreyBoxRateModel(RateModel):
     needs a horizon of the order of its cold-node time constant for the current to show in Tc.)
     """
 
-    def __init__(self, params: PlantParams, state: StateEstimate, dt: float,
+    def __init__(self, params: PlantParams, state: StateEstimator, dt: float,
                  limit_a: float = 1.5, horizon_s: float | None = None) -> None:
         self.params = params
         self.state = state
@@ -105,12 +122,12 @@ class GreyBoxRateModel(RateModel):
 
     def exact(self, u: np.ndarray) -> np.ndarray:
         """The horizon-mean rate stepped for every candidate (reference for the quadratic)."""
-        tc, tm, th, qd = self.state.est.x.tolist()
+        tc, tm, th, qd = self.state.x.tolist()
         return np.asarray((self._step(tc, tm, th, u, self.q0 + qd, self.ta)[0] - tc) / self.h)
 
     def coefficients(self) -> tuple[float, float, float]:
         """(a, b, c) with rate(u) = a + b·u + c·u², at the present estimate (cached per cycle)."""
-        x = self.state.est.x
+        x = self.state.x
         key = (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
         if key != self._key:
             tc, tm, th, qd = key
@@ -127,14 +144,15 @@ class GreyBoxRateModel(RateModel):
 
 class EstimatedHybridController(HybridController):
     """``ukf+ff+pid`` / ``ekf+ff+pid``: the paper's blend around the three-node feedforward on
-    the estimated state, with the PID, the blend and the reference trajectory on filtered Tc."""
+    the estimated state, with the PID, the blend and the reference trajectory on filtered Tc.
+    ``state`` is the loop's estimator, built by the caller (its model is the feedforward's)."""
 
-    def __init__(self, kind: str, params: PlantParams, gains: Gains | None = None,
-                 dt: float = 0.01, horizon_s: float | None = None, **noise: Any) -> None:
-        self.state = StateEstimate(kind, params, **noise)
+    def __init__(self, state: StateEstimator, gains: Gains | None = None,
+                 dt: float = 0.01, horizon_s: float | None = None) -> None:
+        self.state = state
         limit = (gains or Gains()).limit_a
-        super().__init__(GreyBoxRateModel(params, self.state, dt, limit, horizon_s),
-                         f"{kind}+ff+pid", gains, dt=dt)
+        super().__init__(GreyBoxRateModel(state.params, state, dt, limit, horizon_s),
+                         f"{state.kind}+ff+pid", gains, dt=dt)
 
     def reset(self, measurement: float, current: float) -> None:
         self.state.reset(measurement, current)
@@ -148,13 +166,14 @@ class EstimatedHybridController(HybridController):
 
 
 class FilteredController(Controller):
-    """Any controller run on the estimator's filtered Tc instead of the raw measurement."""
+    """A controller without an estimator of its own, run on ``state``'s filtered Tc instead of
+    the raw measurement."""
 
-    def __init__(self, inner: Controller, kind: str, params: PlantParams, **noise: Any) -> None:
+    def __init__(self, inner: Controller, state: StateEstimator) -> None:
         super().__init__()
         self.inner = inner
-        self.state = StateEstimate(kind, params, **noise)
-        self.name = f"{inner.name}+{kind}"
+        self.state = state
+        self.name = f"{inner.name}+{state.kind}"
 
     def reset(self, measurement: float, current: float) -> None:
         self.state.reset(measurement, current)
@@ -167,36 +186,13 @@ class FilteredController(Controller):
         return u
 
 
-def _greybox_params(models: dict[str, Any], name: str) -> PlantParams:
-    gb = models.get("greybox")
-    if gb is None:
-        from tecctl.errors import ConfigError
-
-        raise ConfigError(f"controller {name!r} needs the identified three-node model: --model DIR "
-                          "from a `tecctl fit` run without --no-greybox")
-    return gb if isinstance(gb, PlantParams) else gb.params
+def _build_estimated(res: ControllerResources, state: StateEstimator | None) -> Controller:
+    assert state is not None  # the registry builds it (spec.estimators is not empty)
+    return EstimatedHybridController(state, res.gains, dt=res.dt)
 
 
-def make_estimated_controller(name: str, models: dict[str, Any], gains: Gains | None = None,
-                              dt: float = 0.01) -> Controller:
-    """``ukf+ff+pid`` / ``ekf+ff+pid``. ``models["greybox"]``: a GreyBoxResult or PlantParams;
-    ``models["estimator_options"]``: keyword arguments of the estimator (noise settings)."""
-    kind = name.split("+")[0]
-    return EstimatedHybridController(kind, _greybox_params(models, name), gains, dt=dt,
-                                     **models.get("estimator_options", {}))
-
-
-def with_estimator(ctrl: Controller, kind: str, models: dict[str, Any]) -> Controller:
-    """``ctrl`` on filtered Tc (``--estimator``); an estimator-fed controller is returned as is
-    when its own estimator is ``kind`` (a different one is an error)."""
-    from tecctl.errors import ConfigError
-
-    if kind not in ESTIMATORS:
-        raise ConfigError(f"--estimator {kind!r}: choose one of {', '.join(ESTIMATORS)}")
-    if isinstance(ctrl, EstimatedHybridController):
-        if ctrl.state.kind != kind:
-            raise ConfigError(f"controller {ctrl.name!r} has its own estimator; it does not take "
-                              f"--estimator {kind}")
-        return ctrl
-    return FilteredController(ctrl, kind, _greybox_params(models, ctrl.name),
-                              **models.get("estimator_options", {}))
+for _kind in ESTIMATORS:
+    register(ControllerSpec(
+        f"{_kind}+ff+pid", frozenset({GREYBOX}), _build_estimated,
+        f"a {_kind.upper()} over the identified three-node model: its feedforward at the "
+        "estimated state, blended with the PID on filtered Tc", estimators=(_kind,)))

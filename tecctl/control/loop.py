@@ -18,6 +18,7 @@ import numpy as np
 
 from tecctl.control.controllers import Controller
 from tecctl.control.metrics import compute_metrics
+from tecctl.control.plantcontrols import require_plant_controls
 from tecctl.control.scenarios import Scenario
 from tecctl.log.writer import LogWriter
 from tecctl_drivers.base import Driver
@@ -55,15 +56,6 @@ class LoopResult:
                 "overruns": float(self.overruns)}
 
 
-def settle_plant(driver: Driver, tc: float) -> float | None:
-    """Put a simulated module in the steady state holding ``tc``; returns the holding current,
-    or None for a real board (which the caller pre-rolls instead)."""
-    settle = getattr(driver, "settle_at", None)
-    if settle is None:
-        return None
-    return float(settle(tc))
-
-
 def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, dt: float = 0.01,
                     writer: LogWriter | None = None,
                     progress: Callable[[float, float, float], None] | None = None,
@@ -72,8 +64,12 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
 
     The caller owns the driver's context (the output is disabled on every way out) and the
     writer. On the simulator the module starts settled at the scenario's initial setpoint; on a
-    board the loop first runs ``preroll_s`` seconds at that setpoint, unlogged.
+    board the loop first runs ``preroll_s`` seconds at that setpoint, unlogged. A scenario that
+    changes the heat load or the ambient needs a driver with
+    :class:`~tecctl.control.plantcontrols.PlantControls` (else a ConfigError, before anything
+    runs).
     """
+    controls = require_plant_controls(scenario, driver)
     clock = driver.clock
     n = round(scenario.duration / dt)
     t_arr = np.empty(n)
@@ -84,7 +80,7 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     has_truth = has_est = False
     overruns = 0
 
-    hold = settle_plant(driver, scenario.initial_tc)
+    hold = None if controls is None else float(controls.settle_at(scenario.initial_tc))
     driver.enable_output()
     if hold is not None:
         driver.set_current(hold)
@@ -103,21 +99,21 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     if writer is not None:
         writer.begin_run({"scenario": scenario.name, "controller": controller.name})
 
-    sim_setters = {"heat_load": getattr(driver, "set_heat_load", None),
-                   "ambient": getattr(driver, "set_ambient", None)}
-    base_q = getattr(getattr(driver, "plant", None), "q_laser", None)
-    base_ta = getattr(getattr(driver, "plant", None), "t_amb", None)
     kinds = {d.kind for d in scenario.disturbances}
+    # the disturbances are offsets from the plant's environment at the start
+    base_q = controls.plant.q_laser if controls is not None else 0.0
+    base_ta = controls.plant.t_amb if controls is not None else 0.0
     t0 = clock.now()
     for k in range(n):
         target = t0 + k * dt
         clock.sleep_until(target)
         start = clock.now()
         tk = k * dt
-        if "heat_load" in kinds and sim_setters["heat_load"] and base_q is not None:
-            sim_setters["heat_load"](base_q + scenario.disturbance("heat_load", tk))
-        if "ambient" in kinds and sim_setters["ambient"] and base_ta is not None:
-            sim_setters["ambient"](base_ta + scenario.disturbance("ambient", tk))
+        if controls is not None:  # (a scenario that needs it has it: checked above)
+            if "heat_load" in kinds:
+                controls.set_heat_load(base_q + scenario.disturbance("heat_load", tk))
+            if "ambient" in kinds:
+                controls.set_ambient(base_ta + scenario.disturbance("ambient", tk))
         s = driver.read()
         r = scenario.setpoint(tk)
         c0 = time.perf_counter()

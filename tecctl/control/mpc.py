@@ -36,9 +36,11 @@ Every cycle (10 ms):
    OSQP would fit, but a box-only 15-variable QP is a few 15×15 solves in numpy (tens of µs),
    with no dependency and an exact answer (no ADMM tolerance).
 
-``mpc`` uses the grey-box model that ``tecctl fit`` identified (``models["greybox"]``);
+``mpc`` uses the grey-box model that ``tecctl fit`` identified (requirement ``greybox``);
 ``mpc-oracle`` (simulator only, for the bounds study) uses the module's true parameters
-(``models["oracle"]``) and is labelled as such everywhere.
+(``oracle``) and is labelled as such everywhere. The estimator of step 1 is *given* to the MPC
+(built beside it by :func:`tecctl.control.registry.build_controller`, or by
+:func:`mpc_estimator`): ``--estimator ukf`` makes it a UKF instead of the EKF, never a second filter.
 """
 
 from __future__ import annotations
@@ -48,12 +50,25 @@ from typing import Any
 import numpy as np
 
 from tecctl.control.controllers import Controller
-from tecctl.errors import ConfigError
+from tecctl.control.estimated import StateEstimate
+from tecctl.control.registry import (
+    ESTIMATORS,
+    GREYBOX,
+    ORACLE,
+    ControllerResources,
+    ControllerSpec,
+    NoiseOptions,
+    StateEstimator,
+    register,
+)
 from tecctl.plant.params import PlantParams
 from tecctl.plant.threenode import make_rhs
 
 MPC_Q_DIST_W = 3e-4  # W/sqrt(s), steady state (the estimators' default is 3e-3)
 MPC_Q_BOOST = 100.0  # cap of the adaptive amplitude scale
+# a small steady-state disturbance noise (low loop noise) that opens up when the innovations
+# outgrow their spread (model error in a transient): see kalman.py
+MPC_NOISE = NoiseOptions(q_dist_w=MPC_Q_DIST_W, q_boost=MPC_Q_BOOST)
 DEFAULT_BLOCKS = (1, 1, 2, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 80)
 
 
@@ -100,6 +115,8 @@ class MpcController(Controller):
     """Linearised, move-blocked MPC with a Kalman state estimate (see the module docstring).
 
     :param params: the model (identified, or the true one for ``mpc-oracle``).
+    :param estimator: the state estimate the MPC plans from (reset and stepped by the MPC, which
+        is its only user); :func:`mpc_estimator` builds the default one.
     :param rho: weight of the current moves (A⁻²·K²·s); the trade between speed and the sensor
         noise passed to the current.
     :param terminal: weight of the steady-state term (K⁻²·K²).
@@ -110,13 +127,10 @@ class MpcController(Controller):
         so turn it off there (the heat-load state then absorbs a current offset, more slowly).
     """
 
-    def __init__(self, params: PlantParams, name: str = "mpc", dt: float = 0.01,
-                 limit_a: float = 1.5, blocks: tuple[int, ...] = DEFAULT_BLOCKS,
-                 rho: float = 2e-5, terminal: float = 3.0, estimator: str = "ekf",
-                 plan_offset: bool = True, **noise: Any) -> None:
+    def __init__(self, params: PlantParams, estimator: StateEstimator, name: str = "mpc",
+                 dt: float = 0.01, limit_a: float = 1.5, blocks: tuple[int, ...] = DEFAULT_BLOCKS,
+                 rho: float = 2e-5, terminal: float = 3.0, plan_offset: bool = True) -> None:
         super().__init__()
-        from tecctl.control.estimated import StateEstimate
-
         self.name = name
         self.params = params
         self.limit = float(limit_a)
@@ -126,10 +140,7 @@ class MpcController(Controller):
         self.rho = rho
         self.terminal = terminal
         self.plan_offset = plan_offset
-        # a small steady-state disturbance noise (low loop noise) that opens up when the
-        # innovations outgrow their spread (model error in a transient): see kalman.py
-        noise = {"q_dist_w": MPC_Q_DIST_W, "q_boost": MPC_Q_BOOST, **noise}
-        self.state = StateEstimate(estimator, params, **noise)
+        self.state = estimator
         self._rhs = make_rhs(params)
         self.q0, self.ta = float(params.q_laser), float(params.t_amb)
         # difference operator of the moves: (D u)_k = u_k - u_{k-1}, u_{-1} the last command
@@ -171,7 +182,7 @@ class MpcController(Controller):
         """Solve the QP from the present estimate; returns the planned block currents (applied
         at the board: the command plus the input offset, bounded so the command is within
         ±limit)."""
-        x = self.state.est.x
+        x = self.state.x
         jac, f0, g1, g2 = self._model(x, self.u_prev)
         lam, vec = np.linalg.eig(jac)
         lam, vec = lam.real, vec.real
@@ -229,38 +240,25 @@ class MpcController(Controller):
         return self.u_cmd
 
 
-def _plant(models: dict[str, Any], key: str) -> PlantParams | None:
-    v = models.get(key)
-    if v is None:
-        return None
-    return v if isinstance(v, PlantParams) else v.params
+def mpc_estimator(params: PlantParams, kind: str = "ekf",
+                  noise: NoiseOptions = NoiseOptions()) -> StateEstimate:
+    """The MPC's default estimator: ``kind`` over ``params`` with :data:`MPC_NOISE` under
+    ``noise``."""
+    return StateEstimate(kind, params, **noise.merged_over(MPC_NOISE).kwargs())
 
 
-def make_baseline_controller(name: str, models: dict[str, Any], dt: float = 0.01) -> Controller:
-    """``autotuned-pid`` (``models["autotune"]``: a TuneResult), ``mpc`` (``models["greybox"]``)
-    and ``mpc-oracle`` (``models["oracle"]``: the simulated module's true PlantParams)."""
-    if name == "autotuned-pid":
-        from tecctl.control.autotune import AutotunedPid, TuneResult
+def _mpc_builder(name: str) -> Any:
+    def build(res: ControllerResources, state: StateEstimator | None) -> Controller:
+        assert state is not None  # the registry builds it (spec.estimators is not empty)
+        return MpcController(state.params, state, name, dt=res.dt)
+    return build
 
-        tuning = models.get("autotune")
-        if tuning is None:
-            raise ConfigError("autotuned-pid needs gains: --gains FILE from `tecctl tune` (on sim "
-                              "`tecctl control` tunes the module itself when none is given)")
-        if not isinstance(tuning, TuneResult):
-            tuning = TuneResult.from_dict(tuning)
-        return AutotunedPid(tuning)
-    opts = dict(models.get("mpc_options", {}))
-    opts.update(models.get("estimator_options", {}))
-    if name == "mpc":
-        p = _plant(models, "greybox")
-        if p is None:
-            raise ConfigError("controller 'mpc' needs the identified three-node model: --model DIR "
-                              "from a `tecctl fit` run without --no-greybox")
-        return MpcController(p, "mpc", dt=dt, **opts)
-    if name == "mpc-oracle":
-        p = _plant(models, "oracle")
-        if p is None:
-            raise ConfigError("'mpc-oracle' runs on the simulator's true module parameters only "
-                              "(--driver sim)")
-        return MpcController(p, "mpc-oracle", dt=dt, **opts)
-    raise ConfigError(f"unknown baseline controller {name!r}")
+
+register(ControllerSpec("mpc", frozenset({GREYBOX}), _mpc_builder("mpc"),
+                        "model-predictive control over the identified three-node model",
+                        estimators=("ekf", *(k for k in ESTIMATORS if k != "ekf")),
+                        noise=MPC_NOISE))
+register(ControllerSpec("mpc-oracle", frozenset({ORACLE}), _mpc_builder("mpc-oracle"),
+                        "the MPC on the simulated module's true parameters (bounds study)",
+                        estimators=("ekf", *(k for k in ESTIMATORS if k != "ekf")),
+                        estimator_model=ORACLE, noise=MPC_NOISE))

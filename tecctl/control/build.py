@@ -1,0 +1,56 @@
+"""Building a registered controller with its estimator: the composition of
+:mod:`tecctl.control.registry` (what a controller needs) with :mod:`tecctl.control.estimated` (the
+estimator). A loop has one filter, by construction: it is built here, beside the controller,
+and either handed to a controller that filters its own measurement or put in front of one that
+does not (see the registry's docstring)."""
+
+from __future__ import annotations
+
+from tecctl.control.base import Controller
+from tecctl.control.estimated import FilteredController, StateEstimate
+from tecctl.control.registry import (
+    GREYBOX,
+    ControllerResources,
+    check_estimator,
+    describe_need,
+    requirements,
+    spec,
+)
+from tecctl.errors import ConfigError
+
+
+def _missing(name: str, need: set[str]) -> ConfigError:
+    how = "; ".join(describe_need(n) for n in sorted(need))
+    return ConfigError(f"controller {name!r} needs {how}")
+
+
+def build_controller(name: str, resources: ControllerResources) -> Controller:
+    """Build ``name`` from ``resources``; a missing resource is a ConfigError naming the option.
+
+    With ``resources.estimator`` set, the one estimator of the loop is that kind: the
+    controller's own (a controller that filters) or one put in front of it (one that does not).
+    """
+    s = spec(name)
+    kind = resources.estimator
+    check_estimator(kind)
+    missing = requirements([name], kind) - resources.provides()
+    if missing:
+        raise _missing(name, missing)
+    if s.estimators:
+        own = kind or s.estimators[0]
+        if own not in s.estimators:
+            raise ConfigError(f"controller {name!r} filters with its own "
+                              f"{'/'.join(s.estimators)}; it does not take --estimator {kind}")
+        params = resources.greybox if s.estimator_model == GREYBOX else resources.oracle
+        assert params is not None  # checked above
+        state = StateEstimate(own, params, **resources.noise.merged_over(s.noise).kwargs())
+        ctrl = s.build(resources, state)
+        if kind is not None and f"{kind}+" not in name:  # the kind is not in the name already
+            ctrl.name = f"{ctrl.name}+{kind}"
+        return ctrl
+    ctrl = s.build(resources, None)
+    if kind is None:
+        return ctrl
+    assert resources.greybox is not None  # checked above
+    return FilteredController(ctrl, StateEstimate(kind, resources.greybox,
+                                                  **resources.noise.kwargs()))
