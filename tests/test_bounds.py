@@ -42,7 +42,7 @@ def test_error_energy_bracket_bounds_a_real_controller() -> None:
 
     from tecctl.control.bounds import settling_bracket
     from tecctl.control.loop import run_closed_loop
-    from tecctl.control.mpc import MpcController
+    from tecctl.control.mpc import MpcController, mpc_estimator
     from tecctl.control.scenarios import Scenario
     from tecctl.plant.params import module_params
     from tecctl_drivers.sim import SimDriver
@@ -52,7 +52,7 @@ def test_error_energy_bracket_bounds_a_real_controller() -> None:
     assert 0.0 < b["sq_err_lower"] <= b["sq_err_upper"]
     scen = Scenario("s", "", 4.0, 25.0, [(0.0, 25.0), (0.5, 27.0)])
     with SimDriver(preset="butterfly", module="SN0001") as drv:
-        out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
+        out = run_closed_loop(drv, MpcController(p, mpc_estimator(p), "mpc-oracle"), scen)
     e = out.tc_true - out.setpoint
     energy = float(np.sum(e * e)) * 0.01
     # within 4 % of the bound: the MPC is close to the physical limit, and never below it

@@ -11,16 +11,17 @@ import pytest
 from typer.testing import CliRunner
 
 from tecctl.cli import app
-from tecctl.control.controllers import (
+from tecctl.control.build import build_controller
+from tecctl.control.controllers import PidController
+from tecctl.control.hybrid import (
     HybridController,
     LagHistory,
-    PidController,
     ReferenceModel,
     RowModel,
     SurrogateInverter,
     blend_weights,
-    make_controller,
 )
+from tecctl.control.registry import ControllerResources
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.metrics import compute_metrics
 from tecctl.control.scenarios import Scenario, load_scenario, parse_scenario
@@ -165,11 +166,11 @@ def test_reference_trajectory_follows_the_setpoint() -> None:
     assert r_f == pytest.approx(27.0, abs=1e-6) and abs(rate) < 1e-5
 
 
-def test_make_controller_errors() -> None:
-    with pytest.raises(ConfigError, match="needs a PINN model"):
-        make_controller("pinn+pid")
+def test_build_controller_errors() -> None:
+    with pytest.raises(ConfigError, match="needs a PINN surrogate: --model DIR"):
+        build_controller("pinn+pid", ControllerResources())
     with pytest.raises(ConfigError, match="unknown controller"):
-        make_controller("fuzzy")
+        build_controller("fuzzy", ControllerResources())
 
 
 def test_limit_trip_in_the_loop_disables_the_output() -> None:

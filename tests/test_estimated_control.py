@@ -14,12 +14,9 @@ import pytest
 from typer.testing import CliRunner
 
 from tecctl.cli import app
-from tecctl.control.controllers import CONTROLLERS, PidController, make_controller
-from tecctl.control.estimated import (
-    EstimatedHybridController,
-    FilteredController,
-    with_estimator,
-)
+from tecctl.control.build import build_controller
+from tecctl.control.estimated import EstimatedHybridController, FilteredController
+from tecctl.control.registry import ControllerResources, available_controllers
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.scenarios import load_scenario
 from tecctl.errors import ConfigError
@@ -168,11 +165,11 @@ def test_fit_no_greybox_and_warning_at_bounds(fitted: tuple[Path, dict[str, Any]
 
 
 def test_controllers_registered_and_feedforward_model() -> None:
-    assert {"ukf+ff+pid", "ekf+ff+pid"} <= set(CONTROLLERS)
+    assert {"ukf+ff+pid", "ekf+ff+pid"} <= set(available_controllers())
     p = module_params("paper", "SN0001")
     with pytest.raises(ConfigError, match="identified three-node model"):
-        make_controller("ukf+ff+pid")
-    ctrl = make_controller("ukf+ff+pid", {"greybox": p}, dt=0.01)
+        build_controller("ukf+ff+pid", ControllerResources())
+    ctrl = build_controller("ukf+ff+pid", ControllerResources(greybox=p))
     assert isinstance(ctrl, EstimatedHybridController) and ctrl.name == "ukf+ff+pid"
     # the quadratic the inversion searches is the stepped model's rate to < 1e-3 K/s
     u = np.linspace(-1.5, 1.5, 61)
@@ -180,8 +177,11 @@ def test_controllers_registered_and_feedforward_model() -> None:
         ctrl.state.est.reset(x[0], x[1], x[2], x[3])
         m = ctrl.model
         assert np.max(np.abs(m.rates(u, 0.0, x[0], ctrl.history) - m.exact(u))) < 1e-3
-    assert with_estimator(ctrl, "ukf", {}) is ctrl
-    wrapped = with_estimator(PidController(), "ekf", {"greybox": p})
+    same = build_controller("ukf+ff+pid", ControllerResources(greybox=p, estimator="ukf"))
+    assert isinstance(same, EstimatedHybridController) and same.name == "ukf+ff+pid"
+    with pytest.raises(ConfigError, match="does not take --estimator ekf"):
+        build_controller("ukf+ff+pid", ControllerResources(greybox=p, estimator="ekf"))
+    wrapped = build_controller("pid", ControllerResources(greybox=p, estimator="ekf"))
     assert isinstance(wrapped, FilteredController) and wrapped.name == "pid+ekf"
 
 
@@ -192,7 +192,7 @@ def test_true_model_estimates_hidden_nodes_in_the_loop() -> None:
     sc = load_scenario("disturbance")
     drv = SimDriver(preset="paper", module="SN0001", seed=3)
     with drv:
-        res = run_closed_loop(drv, make_controller("ekf+ff+pid", {"greybox": p}), sc)
+        res = run_closed_loop(drv, build_controller("ekf+ff+pid", ControllerResources(greybox=p)), sc)
     assert res.tm_est is not None and res.th_est is not None and len(res.tm_est) == len(res.t)
     # measured: Tm 5.1, Th 7.2 mK (the q_dist state trades against the hidden nodes in transients)
     assert res.metrics["tm_est_rmse_mk"] < 10.0 and res.metrics["th_est_rmse_mk"] < 10.0

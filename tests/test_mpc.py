@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize
 
+from tecctl.control.base import Controller
 from tecctl.control.loop import run_closed_loop
-from tecctl.control.mpc import MpcController, solve_box_qp
+from tecctl.control.mpc import MpcController, mpc_estimator, solve_box_qp
+from tecctl.control.registry import NoiseOptions
 from tecctl.control.scenarios import Scenario
 from tecctl.plant.params import module_params
 from tecctl_drivers.sim import SimDriver
@@ -26,12 +28,38 @@ def test_box_qp_matches_reference() -> None:
         assert 0.5 * x @ h @ x + g @ x <= ref.fun + 1e-7
 
 
-def test_mpc_oracle_step_respects_limit_and_settles() -> None:
+class PlanRecorder(Controller):
+    """The MPC, with its plan, box and estimated current offset recorded every cycle."""
+
+    def __init__(self, mpc: MpcController) -> None:
+        super().__init__()
+        self.mpc, self.name = mpc, mpc.name
+        self.plans: list[np.ndarray] = []
+        self.offsets: list[float] = []
+
+    def reset(self, measurement: float, current: float) -> None:
+        self.mpc.reset(measurement, current)
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        u = self.mpc.update(setpoint, measurement, current, dt)
+        self.last = self.mpc.last
+        self.plans.append(self.mpc.u_plan.copy())
+        self.offsets.append(self.mpc.offset)
+        return u
+
+
+def test_mpc_oracle_step_plans_within_its_box_and_settles() -> None:
+    """The QP's own plan respects the ±limit box at every cycle, and the constraint is active
+    (the step is planned at full current: a plan that ignored the box would ask for more)."""
     p = module_params("butterfly", "SN0001")
     scen = Scenario("s", "", 5.0, 25.0, [(0.0, 25.0), (0.5, 27.0)])
+    rec = PlanRecorder(MpcController(p, mpc_estimator(p), "mpc-oracle"))
     with SimDriver(preset="butterfly", module="SN0001") as drv:
-        out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
-    assert np.abs(out.current).max() <= 1.5
+        out = run_closed_loop(drv, rec, scen)
+    plans, offsets = np.array(rec.plans), np.array(rec.offsets)[:, None]
+    assert np.all(plans <= 1.5 + offsets + 1e-9) and np.all(plans >= -1.5 + offsets - 1e-9)
+    step = (out.t >= 0.5) & (out.t < 0.6)
+    assert np.any(np.isclose(plans[step, 0], 1.5 + offsets[step, 0], atol=1e-6))
     assert out.metrics["settling_s"] < 1.0
 
 
@@ -42,9 +70,11 @@ def test_adaptive_estimator_makes_mpc_robust_to_module_spread() -> None:
     p = module_params("paper", "SN0001")
     scen = Scenario("s", "", 4.0, 25.0, [(0.0, 25.0), (0.5, 27.0)])
     out = {}
-    for label, kw in (("adaptive", {}), ("fixed", {"q_boost": 1.0, "q_dist_w": 3e-3})):
+    for label, noise in (("adaptive", NoiseOptions()),
+                         ("fixed", NoiseOptions(q_boost=1.0, q_dist_w=3e-3))):
         with SimDriver(preset="paper", module="SN0002") as drv:
-            out[label] = run_closed_loop(drv, MpcController(p, "mpc", **kw), scen).metrics
+            ctrl = MpcController(p, mpc_estimator(p, noise=noise), "mpc")
+            out[label] = run_closed_loop(drv, ctrl, scen).metrics
     assert out["adaptive"]["settling_s"] < 0.3
     assert out["adaptive"]["settling_s"] < 0.5 * out["fixed"]["settling_s"]
     assert out["adaptive"]["overshoot_mk"] < 20.0 < out["fixed"]["overshoot_mk"]
@@ -59,11 +89,14 @@ def test_mpc_plans_around_a_current_added_after_it() -> None:
     p = module_params("paper", "SN0001")
     scen = Scenario("pulse", "", 3.0, 25.0, [(0.0, 25.0)],
                     [Disturbance("current", 1.0, 1.5, 0.4)])
+    rec = PlanRecorder(MpcController(p, mpc_estimator(p), "mpc-oracle"))
     with SimDriver(preset="paper", module="SN0001") as drv:
-        out = run_closed_loop(drv, MpcController(p, "mpc-oracle"), scen)
+        out = run_closed_loop(drv, rec, scen)
     e = 1e3 * (out.tc_true - out.setpoint)
     late = (out.t > 1.6) & (out.t < 2.5)  # the second half of the pulse
     assert np.abs(e[late]).max() < 10.0
     assert out.metrics["peak_dev_mk"] < 35.0
-    # the commands stay within the limit even though the board's current is offset
-    assert np.abs(out.current[late] - 0.4).max() <= 1.5 + 1e-9
+    # what it planned around is the pulse itself, seen in the readback
+    offsets = np.array(rec.offsets)
+    assert np.allclose(offsets[late], 0.4, atol=1e-6)
+    assert np.abs(offsets[out.t < 0.9]).max() < 1e-6
