@@ -45,5 +45,9 @@ def test_gains_roundtrip_and_closed_loop(tmp_path) -> None:
     scen = Scenario("s", "", 8.0, 25.0, [(0.0, 25.0), (1.0, 26.0)])
     with SimDriver(preset="paper", module="SN0001") as drv:
         out = run_closed_loop(drv, AutotunedPid(back), scen)
-    assert out.metrics["settling_s"] < 2.0
-    assert abs(out.current).max() <= 1.5
+    # the tuned gains settle the 1 K step fast and without ringing, and hold the plant's own
+    # holding current at 26 °C afterwards (measured: 0.22 s, 4.8 mK overshoot)
+    assert out.metrics["settling_s"] < 1.0
+    assert out.metrics["overshoot_mk"] < 15.0
+    assert abs(out.current[-200:].mean() - holding_current(module_params("paper", "SN0001"),
+                                                           26.0)) < 5e-3

@@ -21,9 +21,9 @@ from tecctl.control.hybrid import (
     SurrogateInverter,
     blend_weights,
 )
-from tecctl.control.registry import ControllerResources
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.metrics import compute_metrics
+from tecctl.control.registry import ControllerResources
 from tecctl.control.scenarios import Scenario, load_scenario, parse_scenario
 from tecctl.errors import ConfigError, LimitTrip
 from tecctl.log import load_log

@@ -61,7 +61,7 @@ def test_fit_save_reload_numpy_equals_training(tmp_path: Path, dataset: Any, var
 
 
 def test_controller_interface(tmp_path: Path, dataset: Any) -> None:
-    from tecctl.control.controllers import SurrogateRateModel
+    from tecctl.control.hybrid import SurrogateRateModel
 
     res = fit_efficient(dataset, "arxk", "40%", seed=0)
     save_efficient(res, tmp_path / "m")

@@ -16,8 +16,8 @@ from typer.testing import CliRunner
 from tecctl.cli import app
 from tecctl.control.build import build_controller
 from tecctl.control.estimated import EstimatedHybridController, FilteredController
-from tecctl.control.registry import ControllerResources, available_controllers
 from tecctl.control.loop import run_closed_loop
+from tecctl.control.registry import ControllerResources, available_controllers
 from tecctl.control.scenarios import load_scenario
 from tecctl.errors import ConfigError
 from tecctl.estimate.greybox import GreyBoxResult

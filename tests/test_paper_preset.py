@@ -11,6 +11,7 @@ from __future__ import annotations
 from tecctl.control.pid import PID
 from tecctl.control.simloop import run_loop, step_metrics
 from tecctl.plant.params import PAPER
+from tecctl.plant.threenode import holding_current
 
 
 def test_paper_pid_step_row() -> None:
@@ -22,4 +23,7 @@ def test_paper_pid_step_row() -> None:
     assert 0.7 * 8.2e-3 <= m2["ss_error_k"] <= 1.3 * 8.2e-3
     assert m2["overshoot_k"] < 0.02  # not reproduced: the paper has 160 mK
     assert m10["settling_s"] > 40.0  # not reproduced in the ±10 mK reading either
-    assert abs(r.current).max() <= 1.5
+    # the 2 K step saturates the PID (Kp·2 K = 3 A > 1.5 A) and it comes out of saturation
+    # without windup: the last 10 s hold the plant's own holding current at 27 °C (to 2 mA;
+    # measured 0.96 mA, the integrator still closing the 7 mK offset)
+    assert abs(r.current[-1000:].mean() - holding_current(PAPER, 27.0)) < 2e-3

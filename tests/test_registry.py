@@ -43,10 +43,9 @@ class FakeSurrogate:
 
     lag_s = 0.5
     u_mode = "point"
-    meta: dict[str, Any] = {"target_stencil": "forward"}
-
     def __init__(self, variant: str) -> None:
         self.variant = variant
+        self.meta: dict[str, Any] = {"target_stencil": "forward"}
 
     def dtdt(self, *, t: Any, T: Any, u: Any, T_lag1: Any, u_lag1: Any, T_lag2: Any,
              u_lag2: Any) -> np.ndarray:
@@ -176,10 +175,11 @@ class BareBoard(Driver):
 
     def _close_device(self) -> None: ...
 
-    def _set_output(self, on: bool) -> None: ...
+    def _set_output(self, on: bool) -> None:
+        if on:
+            self.was_enabled = True
 
-    def _set_current(self, amps: float) -> None:
-        self.sent = amps
+    def _set_current(self, amps: float) -> None: ...
 
     def _read(self) -> Sample:
         return Sample(t=self.clock.now(), tc=25.0, current=0.0)
@@ -196,7 +196,7 @@ def test_plant_disturbance_on_a_driver_without_it_is_refused_before_running(kind
     scen = Scenario("hl", "", 1.0, 25.0, [(0.0, 25.0)], [Disturbance(kind, 0.2, 0.5, 0.1)])
     with pytest.raises(ConfigError, match=f"changes the {kind}.*driver 'bare' cannot"), drv:
         run_closed_loop(drv, PidController(), scen)
-    assert not drv.output_enabled and not hasattr(drv, "sent")  # nothing ran
+    assert not drv.output_enabled and not hasattr(drv, "was_enabled")  # nothing ran
 
 
 def test_cli_refuses_a_heat_load_scenario_on_a_board() -> None:

@@ -148,7 +148,7 @@ class EfficientModel:
         g = self.correction(cols)
         return self.base(cols) + g, g
 
-    # the controller's predictor interface (tecctl.control.controllers.SurrogateRateModel)
+    # the controller's predictor interface (tecctl.control.hybrid.SurrogateRateModel)
     @property
     def u_mode(self) -> str:
         return str(self.meta.get("u_mode", "mean"))
