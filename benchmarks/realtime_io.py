@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from tecctl.clock import MonotonicClock
-from tecctl_drivers.base import Limits
+from tecctl.driver import Limits
 
 
 def loop(driver: Any, seconds: float, rate: float, requests_per_cycle: int) -> dict[str, Any]:
