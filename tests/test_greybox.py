@@ -168,3 +168,33 @@ def test_runs_start_settled_as_the_simulator_parks_them() -> None:
     tm, th = start_hidden(drv.params, np.array(tcs))
     assert np.allclose(tm, [w[0] for w in want], atol=1e-6)
     assert np.allclose(th, [w[1] for w in want], atol=1e-6)
+
+
+def test_sensor_noise_estimate_recovers_the_simulated_noise_on_both_presets(tmp_path) -> None:
+    """The validation threshold rests on this estimate: it must read the simulator's known
+    sensor noise from the measured Tc alone, on the fast package too."""
+    import subprocess
+    import sys
+
+    from tecctl.estimate.greybox import sensor_noise_k
+    from tecctl.log import load_log
+    from tecctl.plant.params import get_preset
+
+    for preset in ("paper", "butterfly"):
+        out = tmp_path / preset
+        subprocess.run([sys.executable, "-m", "tecctl", "excite", "--driver", "sim", "--preset",
+                        preset, "--profile", "calibration-small", "--duration", "300",
+                        "--module", "SN0007", "--out", str(out), "--db", "none"],
+                       check=True, capture_output=True)
+        est = sensor_noise_k(load_log(out).runs())
+        noise = get_preset(preset).noise_k
+        assert abs(est - noise) / noise < 0.1, (preset, est)
+
+
+def test_validation_verdict_is_ok_only_within_three_times_the_noise() -> None:
+    from tecctl.estimate.greybox import validation_verdict
+
+    assert validation_verdict(5.9, 0.002)["ok"]
+    assert not validation_verdict(6.1, 0.002)["ok"]
+    assert not validation_verdict(float("nan"), 0.002)["ok"]
+    assert "> 3 x noise" in validation_verdict(50.0, 0.002)["reason"]

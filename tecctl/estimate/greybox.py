@@ -92,11 +92,21 @@ class GreyBoxResult:
     identifiability: dict[str, Any]
     param_errors: dict[str, float] | None = None
     fit: dict[str, Any] = field(default_factory=dict)
+    #: the verdict on the held-out free run (see :func:`validation_verdict`); an artifact
+    #: written before it existed has none and counts as not validated
+    validation: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def validated(self) -> bool:
+        """True only when the held-out free-run RMSE is within ``limit_ratio`` x the sensor
+        noise: the one flag every model-based consumer (MPC, acceptance, bounds) must check."""
+        return bool(self.validation.get("ok", False))
 
     def to_dict(self) -> dict[str, Any]:
         return {"params": self.params.to_dict(), "validation_rmse_mk": self.validation_rmse_mk,
                 "fraction_used": self.fraction_used, "identifiability": self.identifiability,
-                "param_errors": self.param_errors, "fit": self.fit}
+                "param_errors": self.param_errors, "fit": self.fit,
+                "validation": self.validation}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GreyBoxResult:
@@ -106,7 +116,8 @@ class GreyBoxResult:
                    identifiability=dict(d["identifiability"]),
                    param_errors=None if d.get("param_errors") is None else
                    {k: float(v) for k, v in d["param_errors"].items()},
-                   fit=dict(d.get("fit", {})))
+                   fit=dict(d.get("fit", {})),
+                   validation=dict(d.get("validation") or {}))
 
 
 class GreyBoxProblem:
@@ -254,6 +265,49 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
         "total_time_s": time.perf_counter() - t_start, "at_bounds": at_bound,
         "x": {n: float(v) for n, v in zip(names, x, strict=True)},
     }
+    verdict = validation_verdict(val["measured"], sensor_noise_k(runs))
     return GreyBoxResult(params=est, validation_rmse_mk=val["measured"],
                          fraction_used=used / total, identifiability=ident, param_errors=errs,
-                         fit=fit)
+                         fit=fit, validation=verdict)
+
+
+#: a model is validated when its held-out free-run RMSE is within this multiple of the noise
+VALIDATION_LIMIT_RATIO = 3.0
+
+
+def sensor_noise_k(runs: list[dict[str, np.ndarray]]) -> float:
+    """Sensor noise (K, 1 sigma) estimated from the measured Tc itself, whatever the plant.
+
+    The robust spread (MAD) of fourth differences, taken where the commanded current is constant
+    over the five samples: white noise of sigma gives sqrt(70)·sigma there, and a smooth thermal
+    response with a held current barely contributes (a few-percent bias on the presets against
+    the simulator's known 2 mK, where second differences read 10-50 % high)."""
+    kernel = np.array([1.0, -4.0, 6.0, -4.0, 1.0])
+    held, every = [], []
+    for r in runs:
+        tc = np.asarray(r["tc_c"], dtype=float)
+        if len(tc) < len(kernel):
+            continue
+        d4 = np.convolve(tc, kernel, mode="valid")
+        cmd = np.lib.stride_tricks.sliding_window_view(np.asarray(r["i_set_a"], dtype=float), 5)
+        every.append(d4)
+        held.append(d4[np.ptp(cmd, axis=1) == 0.0])
+    d = np.concatenate(held) if sum(len(h) for h in held) >= 200 else np.concatenate(every or [np.zeros(1)])
+    mad = float(np.median(np.abs(d - np.median(d))))
+    return max(1.4826 * mad / math.sqrt(70.0), 1e-5)
+
+
+def validation_verdict(free_run_rmse_mk: float, noise_k: float,
+                       limit_ratio: float = VALIDATION_LIMIT_RATIO) -> dict[str, Any]:
+    """``ok`` only for a finite held-out free-run RMSE within ``limit_ratio`` x the noise."""
+    noise_mk = 1e3 * noise_k
+    limit = limit_ratio * noise_mk
+    if not math.isfinite(free_run_rmse_mk):
+        ok, reason = False, "no held-out run to validate on"
+    elif free_run_rmse_mk <= limit:
+        ok, reason = True, f"free-run RMSE {free_run_rmse_mk:.2f} mK <= {limit_ratio:g} x noise {noise_mk:.2f} mK"
+    else:
+        ok, reason = False, (f"free-run RMSE {free_run_rmse_mk:.1f} mK > {limit_ratio:g} x noise "
+                             f"{noise_mk:.2f} mK = {limit:.1f} mK")
+    return {"ok": ok, "free_run_rmse_mk": free_run_rmse_mk, "noise_mk": noise_mk,
+            "limit_ratio": limit_ratio, "limit_mk": limit, "reason": reason}
