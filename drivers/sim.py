@@ -13,15 +13,16 @@ import numpy as np
 
 from tecctl.clock import Clock, MonotonicClock, VirtualClock
 from tecctl.errors import ConfigError
-from tecctl.plant.params import PlantParams, module_params, module_seed
-from tecctl.plant.threenode import ThreeNodePlant
+from tecctl.plant.factory import make_plant
+from tecctl.plant.params import PlantParams, module_seed
 from tecctl_drivers.base import Driver, Limits, Sample
 
 
 class SimDriver(Driver):
     """Simulated module.
 
-    :param preset: plant preset name (``paper``, ``butterfly``) or explicit :class:`PlantParams`.
+    :param preset: plant preset name (``paper``, ``butterfly``, a foreign family of
+        :mod:`tecctl.plant.foreign`) or explicit :class:`PlantParams`.
     :param module: module serial; seeds a reproducible ±10 % parameter spread (None: nominal).
     :param seed: seeds the sensor noise (combined with the module serial).
     :param realtime: follow wall time instead of running as fast as possible.
@@ -40,13 +41,14 @@ class SimDriver(Driver):
             clock = MonotonicClock() if realtime else VirtualClock()
         super().__init__(limits=limits, timeout=timeout, clock=clock)
         try:
-            self.params = module_params(preset, module, spread)
+            self.plant = make_plant(preset, module, spread, dt)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+        #: the three-node parameters (None for a foreign family, which has none)
+        self.params: PlantParams | None = getattr(self.plant, "params", None)
         self.preset = preset if isinstance(preset, str) else "custom"
         self.module = module
-        self.plant = ThreeNodePlant(self.params, dt=dt)
-        self.noise_k = self.params.noise_k if noise_k is None else noise_k
+        self.noise_k = self.plant.noise_k if noise_k is None else noise_k
         self._rng = np.random.default_rng([seed, module_seed(module or "")])
         self._t_plant = self.clock.now()
         self._output = False
@@ -81,15 +83,11 @@ class SimDriver(Driver):
 
     def _read(self) -> Sample:
         self._advance()
-        s = self.plant.state
         i = self.applied_current()
-        tc_meas = s.tc + self.noise_k * float(self._rng.standard_normal())
-        return Sample(
-            t=self._t_plant, tc=tc_meas, current=i,
-            extra={"t_sink": s.th},
-            truth={"tc": s.tc, "tm": s.tm, "th": s.th, "q_load": self.plant.q_laser,
-                   "dtc_dt": self.plant.derivative(i)},
-        )
+        truth = self.plant.truth(i)
+        tc_meas = self.plant.measured_tc() + self.noise_k * float(self._rng.standard_normal())
+        return Sample(t=self._t_plant, tc=tc_meas, current=i, extra={"t_sink": truth["th"]},
+                      truth=truth)
 
     def start_run(self, initial_tc: float | None = None) -> None:
         """Start a run at rest at ``initial_tc``: the steady state that the holding current keeps
@@ -107,12 +105,8 @@ class SimDriver(Driver):
     def settle_at(self, tc: float) -> float:
         """Put the module in the steady state that holds the cold side at ``tc`` °C and return
         the holding current (A). Simulator only: a board is pre-rolled by the loop instead."""
-        from tecctl.plant.threenode import PlantState, holding_current, steady_state
-
         self._advance()
-        i_hold = holding_current(self.params, tc, self.plant.q_laser, self.plant.t_amb)
-        self.plant.state = PlantState(*steady_state(self.params, i_hold, self.plant.q_laser,
-                                                    self.plant.t_amb))
+        i_hold = self.plant.settle(tc)
         self._command = i_hold
         self._t_plant = self.clock.now()
         return i_hold
@@ -128,5 +122,5 @@ class SimDriver(Driver):
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "preset": self.preset, "module": self.module,
-                "plant": self.params.to_dict(), "integration_dt": self.plant.dt,
+                "plant": self.plant.describe(), "integration_dt": self.plant.dt,
                 "noise_k": self.noise_k}

@@ -34,8 +34,8 @@ import numpy as np
 
 from tecctl.clock import Clock, MonotonicClock
 from tecctl.errors import ConfigError
-from tecctl.plant.params import module_params, module_seed
-from tecctl.plant.threenode import ThreeNodePlant
+from tecctl.plant.factory import make_plant
+from tecctl.plant.params import module_seed
 
 log = logging.getLogger(__name__)
 
@@ -149,13 +149,13 @@ class PlantBoard:
                  clock: Clock | None = None, watchdog_s: float = 1.0, hw_limit_a: float = 4.0,
                  noise: bool = True, dt: float = 0.01) -> None:
         try:
-            self.params = module_params(preset, module)
+            self.plant = make_plant(preset, module, dt=dt)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
+        self.params = getattr(self.plant, "params", None)  # three-node only
         self.preset, self.module = preset, module
         self.clock: Clock = clock or MonotonicClock()
-        self.plant = ThreeNodePlant(self.params, dt=dt)
-        self.noise_k = self.params.noise_k if noise else 0.0
+        self.noise_k = self.plant.noise_k if noise else 0.0
         self._rng = np.random.default_rng([seed, module_seed(module or "")])
         self.watchdog_s = watchdog_s
         self.hw_limit_a = hw_limit_a
@@ -200,19 +200,16 @@ class PlantBoard:
             return float("nan")
         if self.sensor_fault == "range":
             return OUT_OF_RANGE_C
-        return self.plant.state.tc + self.noise_k * float(self._rng.standard_normal())
+        return self.plant.measured_tc() + self.noise_k * float(self._rng.standard_normal())
 
     def sink(self) -> float:
         self.advance()
-        return self.plant.state.th
+        return self.plant.truth(self.applied_current())["th"]
 
     def voltage(self) -> float:
         """Terminal voltage: I R + Seebeck EMF across the module."""
         self.advance()
-        s, p = self.plant.state, self.params
-        i = self.applied_current()
-        tj = s.tc if p.junction == "c" else s.tm
-        return float(i * p.resistance(s.th) + p.alpha(s.th) * (s.th - tj))
+        return self.plant.terminal_voltage(self.applied_current())
 
     # -- host activity and the watchdog --------------------------------------------------------
     def host_seen(self) -> None:

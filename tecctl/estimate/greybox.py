@@ -47,7 +47,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tecctl.log.loader import SweepLog
-from tecctl.plant.params import PlantParams, get_preset, module_params
+from tecctl.plant.params import PlantParams, get_preset, module_params, prior_preset
 from tecctl.plant.threenode import make_rhs, make_stepper, time_constants
 
 #: parameters fitted in log space (relative), in this order
@@ -441,7 +441,7 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
     """
     t_start = time.perf_counter()
     if prior is None:
-        prior = str(log.meta.get("preset") or "butterfly")
+        prior = prior_preset(log.meta.get("preset"))
     base = get_preset(prior) if isinstance(prior, str) else prior
     dt = log.period
     runs = log.runs()

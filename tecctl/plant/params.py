@@ -133,7 +133,22 @@ def get_preset(name: str) -> PlantParams:
     try:
         return PRESETS[name]
     except KeyError:
+        from tecctl.plant.foreign import is_foreign
+
+        if is_foreign(name):  # a foreign family has no three-node parameters to hand out
+            raise ValueError(f"preset {name!r} is a foreign plant family (tecctl.plant.foreign), "
+                             f"not a three-node model; three-node presets: "
+                             f"{sorted(PRESETS)}") from None
         raise ValueError(f"unknown plant preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def prior_preset(name: str | None, default: str = "butterfly") -> str:
+    """The three-node preset to identify a sweep of preset ``name`` from: ``default`` where there
+    is none or it names a foreign family (treated as a real board, which comes with no preset
+    name), else ``name`` (an unknown name stays an error for :func:`get_preset`)."""
+    from tecctl.plant.foreign import is_foreign
+
+    return default if not name or is_foreign(name) else name
 
 
 def module_seed(serial: str) -> int:
