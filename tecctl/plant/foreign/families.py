@@ -43,7 +43,7 @@ def junction_ceramic() -> Network:
     separate, measured node hanging off it through a bond whose conductance falls with
     temperature (−2e-3/K, a softening epoxy); the package gas couples the laser and the ceramic to
     the lid (ambient). Nodes: laser 0.05 J/K, cold ceramic 0.04 J/K, hot ceramic + base 1.5 J/K.
-    Time constants ≈ 0.11, 2.3, 4.5 s."""
+    Time constants ≈ 0.144, 2.80, 4.66 s."""
     return Network(
         family="junction-ceramic", nodes=("laser", "cold_ceramic", "hot"),
         c=(0.05, 0.04, 1.5),
@@ -57,7 +57,7 @@ def stray_path() -> Network:
     laser node (bond wires and flex to the package base: 0.02 W/K, ten times the worked set's
     and more than the TEC's own 0.016 W/K), so part of what the TEC pumps flows straight back.
     Nodes: laser 0.05 J/K, cold ceramic 0.03 J/K (junction), hot 1.5 J/K.
-    Time constants ≈ 0.09, 1.6, 4.5 s."""
+    Time constants ≈ 0.090, 1.93, 3.45 s."""
     return Network(
         family="stray-path", nodes=("laser", "cold_ceramic", "hot"),
         c=(0.05, 0.03, 1.5),
@@ -70,7 +70,7 @@ def four_node() -> Network:
     thermistor (0.04 J/K, the measured node, so the laser is not what is measured), the cold
     ceramic (0.03 J/K, junction), the hot ceramic + sink (1.5 J/K). Chip–submount 0.25 W/K,
     submount–ceramic 0.2 W/K, sink 0.5 W/K; the chip also loses 1 mW/K to the lid.
-    Time constants ≈ 0.025, 0.14, 2.7, 5.0 s."""
+    Time constants ≈ 0.026, 0.092, 2.79, 5.03 s."""
     return Network(
         family="four-node", nodes=("chip", "submount", "cold_ceramic", "hot"),
         c=(0.008, 0.04, 0.03, 1.5),
@@ -83,7 +83,7 @@ def lagged_sensor() -> Network:
     the hot ceramic (0.3 J/K) on a package base (1.5 J/K) that the sink holds; the thermistor
     reads the laser node through its own first-order lag of 0.3 s and an ADC pipeline of 4
     periods (40 ms at 10 ms), on the measured value only.
-    Time constants ≈ 0.3 (the sensor), 0.26, 1.8, 4.4 s."""
+    Time constants ≈ 0.302, 2.83, 4.10 s, and the sensor's 0.3 s."""
     return Network(
         family="lagged-sensor", nodes=("laser", "hot_ceramic", "base"),
         c=(0.06, 0.3, 1.5),
@@ -95,7 +95,8 @@ def strong_tdep() -> Network:
     """The worked set's nodes with strongly temperature-dependent laws: Seebeck +5e-3/K (three
     times Bi₂Te₃'s slope), resistance as (T/T0)^3.5 (+47 % at 60 °C), module conduction
     +4e-3/K and a laser bond falling −4e-3/K. Nodes: laser 0.05, cold ceramic 0.03 (junction),
-    hot 1.5 J/K. Time constants ≈ 0.09, 2.6, 4.9 s at rest (they move with the operating point)."""
+    hot 1.5 J/K. Time constants ≈ 0.094, 2.79, 4.76 s at rest (they move with the operating
+    point)."""
     return Network(
         family="strong-tdep", nodes=("laser", "cold_ceramic", "hot"),
         c=(0.05, 0.03, 1.5),
@@ -108,7 +109,7 @@ def heavy_mount() -> Network:
     """plant.md's slower, heavier package (laser + submount 0.4 J/K, cold ceramic 0.1 J/K,
     hot ceramic 3 J/K; laser–ceramic 0.3 W/K, hot–mount 0.6 W/K) on a copper mount of 25 J/K that
     reaches the ambient through 1.2 W/K, so the hot side drifts over tens of seconds.
-    Time constants ≈ 0.3, 3.9, 16, 4.9e1 s."""
+    Time constants ≈ 0.258, 4.25, 21.8, 28.5 s."""
     return Network(
         family="heavy-mount", nodes=("laser", "cold_ceramic", "hot", "mount"),
         c=(0.4, 0.1, 3.0, 25.0),
@@ -125,6 +126,16 @@ NOMINAL: dict[str, Callable[[], Network]] = {
     "heavy-mount": heavy_mount,
 }
 assert tuple(NOMINAL) == tuple(FAMILY_HELP)
+
+#: the time constants (s) each family's docstring states, at rest (tested against the network)
+STATED_TIME_CONSTANTS_S: dict[str, tuple[float, ...]] = {
+    "junction-ceramic": (0.144, 2.80, 4.66),
+    "stray-path": (0.090, 1.93, 3.45),
+    "four-node": (0.026, 0.092, 2.79, 5.03),
+    "lagged-sensor": (0.302, 2.83, 4.10),
+    "strong-tdep": (0.094, 2.79, 4.76),
+    "heavy-mount": (0.258, 4.25, 21.8, 28.5),
+}
 
 
 def family_seed(family: str, serial: str) -> np.random.Generator:
