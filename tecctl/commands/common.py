@@ -15,13 +15,15 @@ from rich.console import Console
 
 from tecctl.errors import ConfigError, TecctlError
 from tecctl.jsonable import json_default
+from tecctl.plant.foreign import FAMILIES
 
 err_console = Console(stderr=True)
 out_console = Console()
 
 DriverOpt = Annotated[str, typer.Option("--driver", "-d", help="Driver name (see `tecctl drivers`).",
                                         envvar="TECCTL_DRIVER")]
-PresetOpt = Annotated[str, typer.Option(help="Simulated plant preset: paper or butterfly.",
+PresetOpt = Annotated[str, typer.Option(help="Simulated plant preset: paper, butterfly (three-node) "
+                                        f"or a foreign family: {', '.join(FAMILIES)}.",
                                         envvar="TECCTL_PRESET")]
 ModuleOpt = Annotated[str | None, typer.Option(
     "--module", "-m", help="Module serial number; on sim it seeds a reproducible ±10 % spread.")]
