@@ -16,6 +16,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from tecctl.errors import ConfigError
+
 KELVIN = 273.15
 
 # Bi2Te3 per-leg Seebeck and resistivity fits (Xuan et al., Cryogenics 2002), T in kelvin.
@@ -129,6 +131,11 @@ SPREAD_FIELDS = ("c_c", "c_m", "c_h", "g_cm", "g_mh", "g_ch", "g_ha", "alpha_ref
                  "q_laser")
 
 
+class ForeignPresetError(ConfigError, ValueError):
+    """A three-node parameter set was asked of a foreign family: a ValueError to the code that
+    builds plants, one clear error line at the CLI."""
+
+
 def get_preset(name: str) -> PlantParams:
     try:
         return PRESETS[name]
@@ -136,7 +143,7 @@ def get_preset(name: str) -> PlantParams:
         from tecctl.plant.foreign import is_foreign
 
         if is_foreign(name):  # a foreign family has no three-node parameters to hand out
-            raise ValueError(f"preset {name!r} is a foreign plant family (tecctl.plant.foreign), "
+            raise ForeignPresetError(f"preset {name!r} is a foreign plant family (tecctl.plant.foreign), "
                              f"not a three-node model; three-node presets: "
                              f"{sorted(PRESETS)}") from None
         raise ValueError(f"unknown plant preset {name!r}; choose one of {sorted(PRESETS)}") from None
