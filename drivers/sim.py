@@ -1,4 +1,4 @@
-"""The ``sim`` driver: the three-node plant behind the same interface as a real board.
+"""The ``sim`` driver: a simulated module (any plant family) behind the same interface as a real board.
 
 It integrates the plant up to the clock's present time on every read, holding the last commanded
 current (zero-order hold, as a board's DAC does). With a virtual clock it runs as fast as the CPU
@@ -20,7 +20,8 @@ from tecctl.plant.params import PlantParams
 class SimDriver(Driver):
     """Simulated module.
 
-    :param preset: plant preset name (``paper``, ``butterfly``) or explicit :class:`PlantParams`.
+    :param preset: plant preset name (``paper``, ``butterfly``, a foreign family of
+        :mod:`tecctl.plant.foreign`) or explicit :class:`PlantParams`.
     :param module: module serial; seeds a reproducible ±10 % parameter spread (None: nominal).
     :param seed: seeds the sensor noise (combined with the module serial).
     :param realtime: follow wall time instead of running as fast as possible.
@@ -28,7 +29,7 @@ class SimDriver(Driver):
     """
 
     name: ClassVar[str] = "sim"
-    description: ClassVar[str] = "simulated three-node TEC plant (default)"
+    description: ClassVar[str] = "simulated TEC module: three-node presets or foreign families (default)"
     simulated: ClassVar[bool] = True
 
     def __init__(self, *, preset: str | PlantParams = "paper", module: str | None = None,
@@ -75,13 +76,9 @@ class SimDriver(Driver):
         self._advance()
         i = self.applied_current()
         tc_meas = self.sim.measure_tc()
-        s = self.sim.state
-        return Sample(
-            t=self.sim.t_plant, tc=tc_meas, current=i,
-            extra={"t_sink": s.th},
-            truth={"tc": s.tc, "tm": s.tm, "th": s.th, "q_load": self.plant.q_laser,
-                   "dtc_dt": self.sim.derivative(i)},
-        )
+        truth = self.sim.truth(i)
+        return Sample(t=self.sim.t_plant, tc=tc_meas, current=i, extra={"t_sink": truth["th"]},
+                      truth=truth)
 
     def start_run(self, initial_tc: float | None = None) -> None:
         """Start a run at rest at ``initial_tc``: the steady state that the holding current keeps
@@ -93,7 +90,7 @@ class SimDriver(Driver):
                 self.sim.settle_at(initial_tc)
                 self._command = 0.0
             except ValueError:  # no current within the bracket holds it
-                self.plant.reset(initial_tc)
+                self.sim.reset(initial_tc)
         self.sim.resync(self.clock.now())
 
     def settle_at(self, tc: float) -> float:
@@ -116,5 +113,5 @@ class SimDriver(Driver):
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "preset": self.preset, "module": self.module,
-                "plant": self.params.to_dict(), "integration_dt": self.plant.dt,
+                "plant": self.sim.describe(), "integration_dt": self.plant.dt,
                 "noise_k": self.noise_k}

@@ -229,7 +229,7 @@ class Driver(ABC):
 ENTRY_POINT_GROUP = "tecctl.drivers"
 
 BUILTIN_DRIVERS: dict[str, tuple[str, str]] = {
-    "sim": ("tecctl_drivers.sim:SimDriver", "simulated three-node TEC plant (default)"),
+    "sim": ("tecctl_drivers.sim:SimDriver", "simulated TEC module: three-node presets or foreign families (default)"),
     "mecom": ("tecctl_drivers.mecom:MeComDriver", "Meerstetter TEC boards over MeCom serial/TCP"),
     "ascii": ("tecctl_drivers.ascii:AsciiDriver", "Arroyo-style SCPI TEC sources (line-based serial)"),
     "can": ("tecctl_drivers.can_driver:CanDriver", "tecctl CAN TEC profile over python-can"),

@@ -573,5 +573,5 @@ def test_module_timeline_rounds_a_float_period_to_whole_steps() -> None:
         now += 0.1
         a.advance(now, 0.3)
     b.plant.step(0.3, 1000 * b.dt)
-    assert a.plant.time == pytest.approx(10.0, abs=1e-9)
-    assert a.state.tc == pytest.approx(b.state.tc, abs=1e-12)
+    assert a.plant.time  # type: ignore[attr-defined] == pytest.approx(10.0, abs=1e-9)
+    assert a.truth(0.0)["tc"] == pytest.approx(b.truth(0.0)["tc"], abs=1e-12)

@@ -134,7 +134,7 @@ class FaultPlan:
 class PlantBoard:
     """A simulated module behind a current-mode output stage.
 
-    :param preset: plant preset (``paper``, ``butterfly``).
+    :param preset: plant preset (``paper``, ``butterfly`` or a foreign family).
     :param module: module serial (seeds the ±10 % parameter spread), None for the nominal plant.
     :param clock: the board's time; the plant is integrated up to ``clock.now()``.
     :param watchdog_s: turn the output off when the host sends nothing for this long while the
@@ -196,7 +196,7 @@ class PlantBoard:
 
     def sink(self) -> float:
         self.advance()
-        return self.plant.state.th
+        return self.sim.sink()
 
     def voltage(self) -> float:
         """Terminal voltage: I R + Seebeck EMF across the module."""

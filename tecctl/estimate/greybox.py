@@ -67,7 +67,7 @@ from tecctl.estimate.greybox_analysis import (
 from tecctl.estimate.segments import Batch, Segment, make_batch, select_segments
 from tecctl.log.loader import SweepLog
 from tecctl.plant.freerun import choose_substeps, simulate_batch
-from tecctl.plant.params import PlantParams, get_preset
+from tecctl.plant.params import PlantParams, get_preset, prior_preset
 from tecctl.plant.states import HOLD_BRACKET_A, start_hidden
 
 # Re-exported: callers (tests, benchmarks, fit reports) import these from here.
@@ -218,7 +218,7 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
     """
     t_start = time.perf_counter()
     if prior is None:
-        prior = str(log.meta.get("preset") or "butterfly")
+        prior = prior_preset(log.meta.get("preset"))
     base = get_preset(prior) if isinstance(prior, str) else prior
     dt = log.period
     runs = log.runs()

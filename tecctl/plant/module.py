@@ -1,38 +1,41 @@
-"""One simulated module as a board sees it: the three-node plant advanced in fixed steps under a
+"""One simulated module as a board sees it: a plant of any family advanced in fixed steps under a
 held current, with sensor noise, a heat load and an ambient that can change.
 
 The ``sim`` driver and every emulated board (MeCom, ASCII, CAN) run this one implementation, so
 they cannot drift apart: the same preset, serial, seed and command sequence give the same
 trajectory and the same noise through either. :func:`build_module` is the one place a simulated
-module is constructed from a preset name and serial.
+module is constructed from a preset name (tecctl's three-node presets or a foreign family,
+:func:`tecctl.plant.factory.make_plant`) and serial.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from tecctl.errors import ConfigError
-from tecctl.plant.params import PlantParams, module_params, module_seed
-from tecctl.plant.states import settled_state
-from tecctl.plant.threenode import PlantState, ThreeNodePlant
+from tecctl.plant.factory import make_plant
+from tecctl.plant.params import PlantParams, module_seed
+from tecctl.plant.protocol import ModulePlant
 
 
 class SimulatedModule:
     """A module plant on a host-independent timeline.
 
-    :param params: the module's plant.
-    :param dt: the integration period (s); the plant only ever moves by whole periods.
-    :param noise_k: standard deviation of the cold-side sensor noise (K).
+    :param plant: the module's plant (any :class:`~tecctl.plant.protocol.ModulePlant`).
+    :param noise_k: standard deviation of the sensor noise (K); default the plant's own.
     :param seed: seeds the sensor noise, combined with the module ``serial`` so that two modules of
         one run draw different noise.
     :param t0: the timeline's start (s, on the caller's clock).
     """
 
-    def __init__(self, params: PlantParams, *, dt: float = 0.01, noise_k: float | None = None,
-                 seed: int = 0, serial: str | None = None, t0: float = 0.0) -> None:
-        self.params = params
-        self.plant = ThreeNodePlant(params, dt=dt)
-        self.noise_k = params.noise_k if noise_k is None else noise_k
+    def __init__(self, plant: ModulePlant, *, noise_k: float | None = None, seed: int = 0,
+                 serial: str | None = None, t0: float = 0.0) -> None:
+        self.plant = plant
+        #: tecctl's three-node parameters; None for a foreign family, which has none
+        self.params: PlantParams | None = getattr(plant, "params", None)
+        self.noise_k = plant.noise_k if noise_k is None else noise_k
         self._rng = np.random.default_rng([seed, module_seed(serial or "")])
         self.t_plant = t0
 
@@ -41,12 +44,8 @@ class SimulatedModule:
         return self.plant.dt
 
     @property
-    def state(self) -> PlantState:
-        return self.plant.state
-
-    @property
     def q_laser(self) -> float:
-        """The laser heat load on the cold node (W)."""
+        """The laser heat load (W)."""
         return float(self.plant.q_laser)
 
     @property
@@ -68,18 +67,24 @@ class SimulatedModule:
         self.t_plant = now
 
     def measure_tc(self) -> float:
-        """The cold-side reading (°C): the true T_c plus one draw of sensor noise."""
-        return self.plant.state.tc + self.noise_k * float(self._rng.standard_normal())
+        """The sensor's reading (°C): what the sensor sees plus one draw of sensor noise."""
+        return self.plant.measured_tc() + self.noise_k * float(self._rng.standard_normal())
+
+    def truth(self, current: float) -> dict[str, float]:
+        """The true state for scoring (``tc``, ``tm``, ``th``, ``q_load``, ``dtc_dt``)."""
+        return self.plant.truth(current)
 
     def derivative(self, current: float) -> float:
         """True dT_c/dt (K/s) at the present state under ``current``."""
-        return self.plant.derivative(current)
+        return float(self.plant.truth(current)["dtc_dt"])
+
+    def sink(self) -> float:
+        """The hot side / heat-sink temperature (°C) a board reports beside the object's."""
+        return float(self.plant.truth(0.0)["th"])
 
     def voltage(self, current: float) -> float:
         """Terminal voltage (V) under ``current``: I R + the Seebeck EMF across the module."""
-        s, p = self.plant.state, self.params
-        tj = s.tc if p.junction == "c" else s.tm
-        return float(current * p.resistance(s.th) + p.alpha(s.th) * (s.th - tj))
+        return float(self.plant.terminal_voltage(current))
 
     def set_heat_load(self, watts: float) -> None:
         self.plant.q_laser = watts
@@ -88,24 +93,31 @@ class SimulatedModule:
         self.plant.t_amb = t_amb
 
     def settle_at(self, tc: float) -> float:
-        """Put the module in the steady state that holds the cold side at ``tc`` °C (under the
-        present heat load and ambient); returns the holding current (A). ``ValueError`` where no
-        current within :data:`~tecctl.plant.states.HOLD_BRACKET_A` holds it."""
-        s = settled_state(self.params, tc, self.q_laser, self.t_amb)
-        if not bool(s.ok):
-            raise ValueError(f"no current within the holding bracket keeps the cold side at {tc} °C")
-        self.plant.state = PlantState(float(tc), float(s.tm), float(s.th))
-        return float(s.current)
+        """Put the module in the steady state that holds the measured node at ``tc`` °C (under
+        the present heat load and ambient); returns the holding current (A). ``ValueError`` where
+        no current holds it."""
+        try:
+            return float(self.plant.settle(tc))
+        except RuntimeError as exc:
+            raise ValueError(str(exc)) from None
+
+    def reset(self, tc: float) -> None:
+        """At rest around a pinned measured node (where no current holds ``tc``)."""
+        self.plant.reset(tc)
+
+    def describe(self) -> dict[str, Any]:
+        return self.plant.describe()
 
 
 def build_module(preset: str | PlantParams, serial: str | None, *, spread: float = 0.10,
                  dt: float = 0.01, noise_k: float | None = None, seed: int = 0,
                  t0: float = 0.0) -> SimulatedModule:
-    """The simulated module ``serial`` of ``preset`` (a name or explicit parameters; serial None:
-    the nominal plant) — the one plant construction behind the ``sim`` driver and the emulated
-    boards. An unknown preset is a :class:`~tecctl.errors.ConfigError`."""
+    """The simulated module ``serial`` of ``preset`` (a three-node preset or foreign family name,
+    or explicit parameters; serial None: the nominal plant) — the one plant construction behind
+    the ``sim`` driver and the emulated boards. An unknown preset is a
+    :class:`~tecctl.errors.ConfigError`."""
     try:
-        params = module_params(preset, serial, spread)
+        plant = make_plant(preset, serial, spread, dt)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    return SimulatedModule(params, dt=dt, noise_k=noise_k, seed=seed, serial=serial, t0=t0)
+    return SimulatedModule(plant, noise_k=noise_k, seed=seed, serial=serial, t0=t0)
