@@ -1,6 +1,6 @@
 """The model artifact: a directory with ``model.safetensors`` (the correction net's float32
-weights) and ``meta.json`` (everything else). Loading reads the safetensors with its numpy reader
-and the JSON; nothing is ever unpickled.
+weights, or a closed-form model's float64 arrays) and ``meta.json`` (everything else). Loading
+reads the safetensors with its numpy reader and the JSON; nothing is ever unpickled.
 
 ``meta.json`` holds: format, tecctl version, module, variant, feature list, lag Δ and decimation,
 ambient temperature, z-score statistics, the frozen one-node parameters (PINN; null otherwise) and
@@ -16,6 +16,13 @@ fraction used, identifiability report, parameter errors on sim), or null after
 every model directory the fit writes, so each directory stays self-contained (copy one, keep its
 estimator model). :func:`load_greybox` reads it from either layout.
 
+Every model kind (the torch PINN / PhysFeat / NN and the closed-form ``arxk`` / ``arx`` /
+``ridge``) is written by :func:`save_model` and read by :func:`load_artifact`, which refuses a
+degenerate directory with one line (:mod:`.validate`: non-finite tensors or statistics, zero
+or negative std, shapes that do not match :mod:`.schema`). Files are written durably and
+deterministically (:mod:`.files`: a temporary file in the same directory, fsync, rename; the
+safetensors header in one canonical order). numpy + safetensors only: nothing imports torch.
+
 Layout of ``tecctl fit --model both --out DIR``: ``DIR/pinn/`` and ``DIR/nn/``, each a model
 directory as above. :func:`find_models` resolves either layout to ``{variant: directory}``.
 """
@@ -24,29 +31,57 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from tecctl import __version__
 from tecctl.errors import ConfigError
-from tecctl.surrogate.features import DECIMATE, VARIANTS, feature_names
+from tecctl.surrogate.features import VARIANTS, feature_names
+from tecctl.surrogate.files import safetensors_bytes, write_durable
+from tecctl.surrogate.schema import (
+    BASE_FEATURES,
+    EFFICIENT_VARIANTS,
+    FORMAT,
+    LAYERS,
+    META,
+    WEIGHT_KEYS,
+    WEIGHTS,
+)
+from tecctl.surrogate.validate import check_common, check_efficient, check_finite, check_paper
 
-FORMAT = "tecctl-surrogate/1"
-WEIGHTS = "model.safetensors"
-META = "meta.json"
-LAYERS = ("inp", "b1a", "b1b", "b2a", "b2b", "mid", "out")
-WEIGHT_KEYS = tuple(f"{layer}.{kind}" for layer in LAYERS for kind in ("weight", "bias"))
+__all__ = ["FORMAT", "LAYERS", "META", "WEIGHTS", "WEIGHT_KEYS", "Artifact", "find_models",
+           "is_efficient_dir", "json_default", "load_artifact", "load_greybox", "load_model",
+           "prepare_out", "read_meta", "read_weights", "save_model", "write_durable"]
+
+
+class Fitted(Protocol):
+    """What :func:`save_model` needs of a fit (``train.FitResult``, ``EfficientFitResult``)."""
+
+    def weight_arrays(self) -> dict[str, np.ndarray]: ...
+
+    def artifact_meta(self) -> dict[str, Any]: ...
 
 
 def _compatible(version: str) -> bool:
     """Same major.minor as this tecctl (0.x minor releases may change the format)."""
     return str(version).split(".")[:2] == __version__.split(".")[:2]
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps`` fallback for numpy scalars and arrays."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+_json_default = json_default  # the old private name, for importers of this module
 
 
 def prepare_out(out: Path, force: bool) -> None:
@@ -64,72 +99,27 @@ def prepare_out(out: Path, force: bool) -> None:
         raise ConfigError(f"cannot write to {out}: {exc.strerror or exc}") from None
 
 
-def build_meta(result: Any, weights_sha: str) -> dict[str, Any]:
-    from tecctl.surrogate.train import config_dict
-
-    h = result.history
-    return {
-        "format": FORMAT,
-        "tecctl_version": __version__,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "module": result.data.get("module"),
-        "variant": result.variant,
-        "features": list(result.features),
-        "lags": bool(result.lags),
-        "lag_s": float(result.lag_s),
-        "decimate": DECIMATE,
-        "u_mode": result.data.get("u_mode", "mean"),
-        "t_amb": float(result.t_amb),
-        "normalisation": result.normaliser.to_dict(),
-        "physics": result.physics.to_dict() if result.physics is not None else None,
-        "physics_only": result.physics_only.to_dict(),
-        "architecture": {"hidden": [128, 128, 128, 64], "activation": "tanh",
-                         "residual": "two blocks of two 128x128 layers", "d_in": len(result.features),
-                         "parameters": h["parameters"], "layers": list(LAYERS),
-                         "output": "base(T,u) + g(x)" if result.physics is not None else "g(x)"},
-        "training": {"seed": result.seed, "config": config_dict(result.config),
-                     "lambda_corr": h["lambda_corr"], "epochs": h["epochs"],
-                     "best_epoch": h["best_epoch"], "best_monitor_loss": h["best_monitor_loss"],
-                     "final_lr": h["final_lr"], "stopped_early": h["stopped_early"]},
-        "budget": result.budget,
-        "data": result.data,
-        "metrics": result.metrics,
-        "weights": WEIGHTS,
-        "weights_sha256": weights_sha,
-    }
-
-
-def save_model(result: Any, out: str | Path, force: bool = False,
+def save_model(result: Fitted, out: str | Path, force: bool = False,
                greybox: dict[str, Any] | None = None) -> Path:
-    """Write one fitted model (a :class:`~tecctl.surrogate.train.FitResult`) to ``out``, with the
-    grey-box entry ``greybox`` (a ``GreyBoxResult.to_dict()``, or None)."""
-    from safetensors.numpy import save_file
-
-    from tecctl.surrogate.models import state_arrays
-
+    """Write one fitted model of any kind to directory ``out``, with the grey-box entry
+    ``greybox`` (a ``GreyBoxResult.to_dict()``, or None). Returns ``out``."""
     p = Path(out)
     prepare_out(p, force)
-    arrays = state_arrays(result.model.net)
-    save_file(arrays, str(p / WEIGHTS), metadata={"format": FORMAT, "variant": result.variant})
-    sha = hashlib.sha256((p / WEIGHTS).read_bytes()).hexdigest()
-    meta = build_meta(result, sha)
-    meta["greybox"] = greybox
-    tmp = p / (META + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
-    os.replace(tmp, p / META)
+    body = result.artifact_meta()
+    raw = safetensors_bytes(result.weight_arrays(), {"format": FORMAT, "variant": body["variant"]})
+    write_durable(p / WEIGHTS, raw)
+    meta = {"format": FORMAT, "tecctl_version": __version__,
+            "created": datetime.now(UTC).isoformat(timespec="seconds"), **body,
+            "weights": WEIGHTS, "weights_sha256": hashlib.sha256(raw).hexdigest(),
+            "greybox": greybox}
+    write_durable(p / META, (json.dumps(meta, indent=2, default=json_default) + "\n").encode())
     return p
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 @dataclass
 class Artifact:
+    """A loaded, validated model directory: its ``meta.json`` and its tensors by name."""
+
     path: Path
     meta: dict[str, Any]
     arrays: dict[str, np.ndarray]
@@ -164,47 +154,64 @@ def read_meta(path: str | Path) -> tuple[Path, dict[str, Any]]:
     return p, meta
 
 
-def read_weights(p: Path, meta: dict[str, Any]) -> dict[str, Any]:
+def read_weights(p: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
     """The safetensors arrays of model directory ``p`` (numpy reader: never unpickles), checked
-    against the checksum in its meta."""
+    against the checksum in its meta and for non-finite values."""
     from safetensors import SafetensorError
-    from safetensors.numpy import load_file
+    from safetensors.numpy import load
 
     raw = (p / WEIGHTS).read_bytes()
     if meta.get("weights_sha256") and hashlib.sha256(raw).hexdigest() != meta["weights_sha256"]:
         raise ConfigError(f"{p / WEIGHTS}: weights do not match the checksum in {META}")
     try:
-        return dict(load_file(str(p / WEIGHTS)))
+        arrays = dict(load(raw))
     except (SafetensorError, OSError, ValueError) as exc:
         raise ConfigError(f"{p / WEIGHTS}: unreadable safetensors ({exc})") from None
+    check_finite(p / WEIGHTS, arrays)
+    return arrays
 
 
-def load_model(path: str | Path, expect_features: list[str] | None = None) -> Artifact:
-    """Read and validate a model directory; any mismatch is a one-line :class:`ConfigError`."""
+def load_artifact(path: str | Path, expect_features: list[str] | None = None,
+                  kinds: tuple[str, ...] = (*VARIANTS, *EFFICIENT_VARIANTS)) -> Artifact:
+    """Read and validate a model directory of one of the variants ``kinds``; any mismatch or
+    degenerate content is a one-line :class:`ConfigError`."""
     p, meta = read_meta(path)
     variant = meta.get("variant")
-    if variant not in VARIANTS:
-        raise ConfigError(f"{p}: unknown model variant {variant!r}")
+    if variant not in kinds:
+        known = variant in VARIANTS or variant in EFFICIENT_VARIANTS
+        raise ConfigError(f"{p}: {'a' if known else 'unknown'} model variant {variant!r}"
+                          f"{' is not one of ' + ', '.join(kinds) if known else ''}")
     feats = meta.get("features")
-    if feats != feature_names(variant, bool(meta.get("lags", True))):
+    paper = variant in VARIANTS
+    if paper and feats != feature_names(variant, bool(meta.get("lags", True))):
         raise ConfigError(f"{p}: features {feats} are not what this tecctl computes for a "
                           f"{variant} model; refit it")
+    if not paper and (meta.get("base") or {}).get("regressors") != BASE_FEATURES[variant]:
+        raise ConfigError(f"{p}: regressors {(meta.get('base') or {}).get('regressors')} are not "
+                          f"what this tecctl computes for a {variant} model; refit it")
     if expect_features is not None and list(expect_features) != feats:
         raise ConfigError(f"{p}: model features {feats} do not match the expected "
                           f"{list(expect_features)}")
     if (variant == "pinn") != (meta.get("physics") is not None):
         raise ConfigError(f"{p}: a {variant} model {'needs' if variant == 'pinn' else 'has no'} "
                           "one-node physics parameters")
+    check_common(p / META, meta)
     arrays = read_weights(p, meta)
-    if set(arrays) != set(WEIGHT_KEYS):
-        raise ConfigError(f"{p / WEIGHTS}: unexpected tensors {sorted(arrays)}")
-    if arrays["inp.weight"].shape != (128, len(feats)):
-        raise ConfigError(f"{p / WEIGHTS}: input layer {arrays['inp.weight'].shape} does not take "
-                          f"{len(feats)} features")
-    norm = meta.get("normalisation") or {}
-    if norm.get("names") != feats or len(norm.get("mean", [])) != len(feats):
-        raise ConfigError(f"{p / META}: normalisation statistics do not match the features")
+    (check_paper if paper else check_efficient)(p, meta, arrays)
     return Artifact(path=p, meta=meta, arrays=arrays)
+
+
+def load_model(path: str | Path, expect_features: list[str] | None = None) -> Artifact:
+    """A validated model directory of one of the paper's variants (pinn / physfeat / nn)."""
+    return load_artifact(path, expect_features, kinds=VARIANTS)
+
+
+def is_efficient_dir(path: str | Path) -> bool:
+    """Whether ``path`` holds a closed-form (arxk / arx / ridge) model directory."""
+    try:
+        return json.loads((Path(path) / META).read_text()).get("variant") in EFFICIENT_VARIANTS
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return False
 
 
 def find_models(path: str | Path) -> dict[str, Path]:

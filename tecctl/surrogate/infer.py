@@ -22,8 +22,13 @@ from typing import Any
 import numpy as np
 
 from tecctl.plant.onenode import OneNodeParams, onenode_dtdt
-from tecctl.surrogate.artifact import LAYERS, Artifact, load_model
+from tecctl.surrogate.artifact import Artifact, load_artifact, load_model
+from tecctl.surrogate.efficient_model import EfficientModel
 from tecctl.surrogate.features import COLUMNS, compute_features
+from tecctl.surrogate.predictor import Predictor
+from tecctl.surrogate.schema import EFFICIENT_VARIANTS, NET, Dense
+
+__all__ = ["NumpySurrogate", "Predictor", "load_predictor"]
 
 # Features that change with the candidate current at a fixed state, and every feature the fast
 # grid path knows (anything else falls back to the generic path).
@@ -32,7 +37,19 @@ _KNOWN_FEATURES = _U_DEPENDENT | {"t", "T", "T_lag1", "u_lag1", "T_lag2", "u_lag
                                   "dT1", "dT2"}
 
 
+def _act(name: str | None) -> Any:
+    if name is None:
+        return lambda h: h
+    if name == "tanh":
+        return np.tanh
+    raise ValueError(f"unknown activation {name!r}")
+
+
 class NumpySurrogate:
+    """The paper's variants in numpy, built from :data:`~tecctl.surrogate.schema.NET` and a
+    loaded artifact. Weights are kept as (in, out) matrices; the normalisation ``_mean``,
+    ``_std`` are (d,). Implements :class:`~tecctl.surrogate.predictor.Predictor`."""
+
     def __init__(self, art: Artifact) -> None:
         self.meta = art.meta
         self.path = art.path
@@ -43,16 +60,17 @@ class NumpySurrogate:
         self._mean = np.asarray(norm["mean"], dtype=float)
         self._std = np.asarray(norm["std"], dtype=float)
         self._w = {k: np.ascontiguousarray(art.arrays[f"{k}.weight"].astype(float).T)
-                   for k in LAYERS}
-        self._b = {k: art.arrays[f"{k}.bias"].astype(float) for k in LAYERS}
+                   for k in NET.layers}
+        self._b = {k: art.arrays[f"{k}.bias"].astype(float) for k in NET.layers}
         phys = art.meta.get("physics")
         self.physics = OneNodeParams.from_dict(phys) if phys is not None else None
         # float32 copies with the z-scoring folded into the first layer, for :meth:`dtdt_grid`
-        w_in = self._w["inp"] / self._std[:, None]
+        first = NET.layers[0]
+        w_in = self._w[first] / self._std[:, None]
         self._w32 = {k: v.astype(np.float32) for k, v in self._w.items()}
         self._b32 = {k: v.astype(np.float32) for k, v in self._b.items()}
-        self._w32["inp"] = w_in.astype(np.float32)
-        self._b32["inp"] = (self._b["inp"] - self._mean @ w_in).astype(np.float32)
+        self._w32[first] = w_in.astype(np.float32)
+        self._b32[first] = (self._b[first] - self._mean @ w_in).astype(np.float32)
         self._u_cols = {name: j for j, name in enumerate(self.features)
                         if name in _U_DEPENDENT}
         self._fast = set(self.features) <= _KNOWN_FEATURES
@@ -64,13 +82,22 @@ class NumpySurrogate:
 
     def correction(self, x_raw: np.ndarray) -> np.ndarray:
         """g(x) for raw (un-normalised) feature rows of shape (..., d)."""
-        w, b = self._w, self._b
         z = (np.asarray(x_raw, dtype=float) - self._mean) / self._std
-        h = np.tanh(z @ w["inp"] + b["inp"])
-        h = h + np.tanh(np.tanh(h @ w["b1a"] + b["b1a"]) @ w["b1b"] + b["b1b"])
-        h = h + np.tanh(np.tanh(h @ w["b2a"] + b["b2a"]) @ w["b2b"] + b["b2b"])
-        h = np.tanh(h @ w["mid"] + b["mid"])
-        return (h @ w["out"] + b["out"])[..., 0]
+        return self._forward(z, self._w, self._b)[..., 0]
+
+    @staticmethod
+    def _forward(h: np.ndarray, w: dict[str, np.ndarray], b: dict[str, np.ndarray]
+                 ) -> np.ndarray:
+        """The net's stages on z-scored rows ``h`` (..., d) -> (..., 1); ``w[layer]`` is
+        (in, out), ``b[layer]`` (out,)."""
+        for stage in NET.stages:
+            if isinstance(stage, Dense):
+                h = _act(stage.activation)(h @ w[stage.name] + b[stage.name])
+                continue
+            act = _act(stage.activation)
+            first, second = stage.names
+            h = h + act(act(h @ w[first] + b[first]) @ w[second] + b[second])
+        return h
 
     def base(self, T: Any, u: Any) -> np.ndarray:
         if self.physics is None:
@@ -133,23 +160,17 @@ class NumpySurrogate:
         x[:] = row
         for name, j in self._u_cols.items():
             x[:, j] = u if name == "u" else (u * T if name == "uT" else u * u)
-        w, b = self._w32, self._b32
-        h = np.tanh(x @ w["inp"] + b["inp"])
-        h += np.tanh(np.tanh(h @ w["b1a"] + b["b1a"]) @ w["b1b"] + b["b1b"])
-        h += np.tanh(np.tanh(h @ w["b2a"] + b["b2a"]) @ w["b2b"] + b["b2b"])
-        h = np.tanh(h @ w["mid"] + b["mid"])
-        g = (h @ w["out"] + b["out"])[:, 0].astype(float)
+        g = self._forward(x, self._w32, self._b32)[:, 0].astype(float)
         if self.physics is None:
             return g
         return np.asarray(onenode_dtdt(self.physics, T, u)) + g
 
 
-def load_predictor(path: str | Path, expect_features: list[str] | None = None) -> Any:
-    """A saved model's numpy predictor (``.variant``, ``.lag_s``, ``.meta``, ``.u_mode``,
-    ``.dtdt``, ``.predict_raw``): a :class:`NumpySurrogate` for the paper's variants, an
-    :class:`~tecctl.surrogate.efficient.EfficientModel` for ``arxk`` / ``arx`` / ``ridge``."""
-    from tecctl.surrogate.efficient import is_efficient_dir, load_efficient
-
-    if is_efficient_dir(path):
-        return load_efficient(path)
-    return NumpySurrogate.load(path, expect_features)
+def load_predictor(path: str | Path, expect_features: list[str] | None = None) -> Predictor:
+    """A saved model's numpy predictor: a :class:`NumpySurrogate` for the paper's variants, an
+    :class:`~tecctl.surrogate.efficient_model.EfficientModel` for ``arxk`` / ``arx`` / ``ridge``
+    (the directory validated once, by :func:`~tecctl.surrogate.artifact.load_artifact`)."""
+    art = load_artifact(path, expect_features)
+    if art.variant in EFFICIENT_VARIANTS:
+        return EfficientModel.from_artifact(art)
+    return NumpySurrogate(art)

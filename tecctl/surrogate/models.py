@@ -1,12 +1,7 @@
 """The paper's three surrogate variants (Table 1) in torch.
 
-The correction network g_θ (section 3.2.3, layout fixed by Table 1's parameter counts)::
-
-    h0 = tanh(W_in x)                       d_in -> 128
-    h1 = h0 + tanh(W12 tanh(W11 h0))        residual block, two 128x128 layers
-    h2 = h1 + tanh(W22 tanh(W21 h1))        residual block, two 128x128 layers
-    h3 = tanh(W3 h2)                        128 -> 64 (widths differ: no skip)
-    g  = W_out h3                           64 -> 1, weights ~ N(0, 0.01), bias 0
+The correction network g_θ is built from :data:`tecctl.surrogate.schema.NET` (its docstring
+draws the layers); the output layer's weights are ~ N(0, 0.01), its bias 0.
 
 12 inputs: 76,033 parameters; 7 inputs: 75,393. Hidden weights are Xavier-uniform (tanh gain 1),
 hidden biases zero. Variants: ``pinn`` = frozen one-node physics f(T, u) + g_θ(12 inputs);
@@ -21,36 +16,48 @@ import torch
 from torch import nn
 
 from tecctl.plant.onenode import OneNodeParams, torch_onenode
-from tecctl.surrogate.artifact import LAYERS  # weight names in forward order (safetensors keys)
+from tecctl.surrogate.schema import NET, Dense
 
-HIDDEN = (128, 128, 128, 64)
 OUT_STD = 0.01
+HIDDEN = tuple(NET.hidden)
 
+
+def _act(name: str | None) -> Any:
+    if name is None:
+        return lambda h: h
+    if name == "tanh":
+        return torch.tanh
+    raise ValueError(f"unknown activation {name!r}")
 
 
 class CorrectionNet(nn.Module):
+    """g_θ built from :data:`tecctl.surrogate.schema.NET`: one ``nn.Linear`` attribute per layer
+    (so the state dict keys are the artifact's tensor names), applied stage by stage."""
+
     def __init__(self, d_in: int, generator: torch.Generator | None = None) -> None:
         super().__init__()
-        w = HIDDEN[0]
-        self.inp = nn.Linear(d_in, w)
-        self.b1a, self.b1b = nn.Linear(w, w), nn.Linear(w, w)
-        self.b2a, self.b2b = nn.Linear(w, w), nn.Linear(w, w)
-        self.mid = nn.Linear(w, HIDDEN[3])
-        self.out = nn.Linear(HIDDEN[3], 1)
+        for layer, (d_out, d_prev) in NET.layer_dims(d_in).items():
+            setattr(self, layer, nn.Linear(d_prev, d_out))
+        last = NET.layers[-1]
         with torch.no_grad():
-            for name in LAYERS[:-1]:
+            for name in NET.layers[:-1]:
                 lin = getattr(self, name)
                 nn.init.xavier_uniform_(lin.weight, generator=generator)
                 nn.init.zeros_(lin.bias)
-            nn.init.normal_(self.out.weight, 0.0, OUT_STD, generator=generator)
-            nn.init.zeros_(self.out.bias)
+            nn.init.normal_(getattr(self, last).weight, 0.0, OUT_STD, generator=generator)
+            nn.init.zeros_(getattr(self, last).bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = torch.tanh(self.inp(x))
-        h = h + torch.tanh(self.b1b(torch.tanh(self.b1a(h))))
-        h = h + torch.tanh(self.b2b(torch.tanh(self.b2a(h))))
-        h = torch.tanh(self.mid(h))
-        return self.out(h).squeeze(-1)
+        """(n, d_in) z-scored rows -> (n,) corrections."""
+        h = x
+        for stage in NET.stages:
+            if isinstance(stage, Dense):
+                h = _act(stage.activation)(getattr(self, stage.name)(h))
+            else:
+                act = _act(stage.activation)
+                a, b = (getattr(self, n) for n in stage.names)
+                h = h + act(b(act(a(h))))
+        return h.squeeze(-1)
 
 
 class Surrogate(nn.Module):

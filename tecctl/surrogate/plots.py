@@ -36,7 +36,7 @@ def scatter_plot(y: np.ndarray, pred: np.ndarray, title: str, path: Path) -> Pat
 def correction_plot(surrogate: Any, path: Path, t_range: tuple[float, float] = (15.0, 40.0),
                     u_range: tuple[float, float] = (-1.5, 1.5), n: int = 81) -> Path:
     """Physics, full output and correction over (T, u) at a steady history (T and u held, so
-    the lags equal the present values; Figure 4). ``surrogate`` is a NumpySurrogate."""
+    the lags equal the present values; Figure 4). ``surrogate`` is any Predictor."""
     plt = _plt()
     tg, ug = np.meshgrid(np.linspace(*t_range, n), np.linspace(*u_range, n))
     cols = {"t": np.full_like(tg, 30.0), "T": tg, "u": ug, "T_lag1": tg, "u_lag1": ug,
@@ -69,6 +69,20 @@ def fit_plots(result: Any, ds: Any, surrogate: Any, out: str | Path) -> list[Pat
     title = (f"{result.variant} · budget {result.budget['n']} · validation R² {m['r2']:.4f}")
     return [scatter_plot(ds.y[val], pred, title, d / f"scatter_{result.variant}.png"),
             correction_plot(surrogate, d / f"correction_{result.variant}.png")]
+
+
+def efficient_plots(result: Any, ds: Any, model: Any, out: str | Path) -> list[Path]:
+    """The scatter (Fig. 2) and the base / output / correction map (Fig. 4) for a closed-form
+    model (an ``EfficientModel``; the map's first panel is its ARX base, not the one-node
+    physics); returns the written paths."""
+    d = Path(out)
+    d.mkdir(parents=True, exist_ok=True)
+    val = result.val_idx
+    pred = model.predict({k: v[val] for k, v in ds.cols.items()})[0]
+    title = (f"{result.variant} · budget {result.budget['n']} · validation R² "
+             f"{result.metrics['r2']:.4f}")
+    return [scatter_plot(ds.y[val], pred, title, d / f"scatter_{result.variant}.png"),
+            correction_plot(model, d / f"correction_{result.variant}.png")]
 
 
 def efficiency_plot(rows: list[dict[str, Any]], path: str | Path,

@@ -32,6 +32,7 @@ import torch
 from tecctl.errors import ConfigError
 from tecctl.plant.onenode import OneNodeParams, calibrate_onenode, onenode_dtdt
 from tecctl.surrogate.features import (
+    DECIMATE,
     Dataset,
     Normaliser,
     feature_names,
@@ -41,7 +42,8 @@ from tecctl.surrogate.features import (
     train_val_split,
 )
 from tecctl.surrogate.metrics import r2_score, regression_metrics
-from tecctl.surrogate.models import Surrogate, count_parameters
+from tecctl.surrogate.models import Surrogate, count_parameters, state_arrays
+from tecctl.surrogate.schema import ACTIVATION, NET, RESIDUAL_NOTE
 
 Progress = Callable[[int, int, float, float], None]  # (epoch, max_epochs, monitor loss, best)
 
@@ -84,6 +86,40 @@ class FitResult:
     fit_idx: np.ndarray | None = None
     monitor_idx: np.ndarray | None = None
     budget_idx: np.ndarray | None = None
+
+    def weight_arrays(self) -> dict[str, np.ndarray]:
+        """The correction net's float32 tensors, keyed as :data:`~tecctl.surrogate.schema.NET`
+        names them (what :func:`tecctl.surrogate.artifact.save_model` writes)."""
+        return state_arrays(self.model.net)
+
+    def artifact_meta(self) -> dict[str, Any]:
+        """This fit's ``meta.json`` body (the artifact adds format, version, checksum, greybox)."""
+        h = self.history
+        return {
+            "module": self.data.get("module"),
+            "variant": self.variant,
+            "features": list(self.features),
+            "lags": bool(self.lags),
+            "lag_s": float(self.lag_s),
+            "decimate": DECIMATE,
+            "u_mode": self.data.get("u_mode", "mean"),
+            "t_amb": float(self.t_amb),
+            "normalisation": self.normaliser.to_dict(),
+            "physics": self.physics.to_dict() if self.physics is not None else None,
+            "physics_only": self.physics_only.to_dict(),
+            "architecture": {"hidden": NET.hidden, "activation": ACTIVATION,
+                             "residual": RESIDUAL_NOTE, "d_in": len(self.features),
+                             "parameters": h["parameters"], "layers": list(NET.layers),
+                             "output": "base(T,u) + g(x)" if self.physics is not None
+                             else "g(x)"},
+            "training": {"seed": self.seed, "config": config_dict(self.config),
+                         "lambda_corr": h["lambda_corr"], "epochs": h["epochs"],
+                         "best_epoch": h["best_epoch"], "best_monitor_loss": h["best_monitor_loss"],
+                         "final_lr": h["final_lr"], "stopped_early": h["stopped_early"]},
+            "budget": self.budget,
+            "data": self.data,
+            "metrics": self.metrics,
+        }
 
 
 def train_net(model: Surrogate, x_fit: np.ndarray, c_fit: np.ndarray, x_mon: np.ndarray,
