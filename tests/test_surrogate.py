@@ -286,6 +286,142 @@ def test_expected_features_and_corrupt_weights(tmp_path: Path, pinn_fit: FitResu
         load_model(tmp_path / "missing")
 
 
+def test_loading_and_numpy_inference_never_import_torch(tmp_path: Path, pinn_fit: FitResult,
+                                                       dataset: Any) -> None:
+    """In a fresh interpreter: the artifact module, the numpy forward pass and the loader (for a
+    paper model and a closed-form one) leave torch (and matplotlib) out of sys.modules."""
+    import subprocess
+    import sys
+
+    from tecctl.surrogate.efficient import fit_efficient, save_efficient
+
+    save_model(pinn_fit, tmp_path / "pinn")
+    save_efficient(fit_efficient(dataset, "arxk", "30%", seed=0), tmp_path / "arxk")
+    code = f"""
+import sys
+import tecctl.surrogate, tecctl.surrogate.artifact, tecctl.surrogate.infer
+from tecctl.surrogate.artifact import load_greybox, load_model
+from tecctl.surrogate.infer import load_predictor
+for d in ("pinn", "arxk"):
+    p = load_predictor({str(tmp_path)!r} + "/" + d)
+    p.dtdt_grid([0.0, 0.5], 1.0, 25.0, 25.0, 0.0, 25.0, 0.0)
+load_model({str(tmp_path)!r} + "/pinn")
+bad = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "matplotlib"))
+print(" ".join(bad) or "clean")
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "clean"
+
+
+def rewrite_weights(model_dir: Path, edit: Any) -> None:
+    """Apply ``edit`` to the saved tensors and store them with a matching checksum, so that only
+    the content check can refuse them."""
+    import hashlib
+
+    from safetensors.numpy import load_file, save_file
+
+    arrays = dict(load_file(str(model_dir / "model.safetensors")))
+    edit(arrays)
+    save_file(arrays, str(model_dir / "model.safetensors"))
+    meta = json.loads((model_dir / "meta.json").read_text())
+    meta["weights_sha256"] = hashlib.sha256((model_dir / "model.safetensors").read_bytes()
+                                            ).hexdigest()
+    (model_dir / "meta.json").write_text(json.dumps(meta))
+
+
+def edit_meta(model_dir: Path, edit: Any) -> None:
+    meta = json.loads((model_dir / "meta.json").read_text())
+    edit(meta)
+    (model_dir / "meta.json").write_text(json.dumps(meta))
+
+
+def _nan_weight(a: dict[str, np.ndarray]) -> None:
+    a["b1a.weight"][3, 5] = np.nan
+
+
+def _inf_bias(a: dict[str, np.ndarray]) -> None:
+    a["out.bias"][0] = np.inf
+
+
+def _wrong_shape(a: dict[str, np.ndarray]) -> None:
+    a["mid.weight"] = np.ascontiguousarray(a["mid.weight"][:, :-1])
+
+
+def _zero_std(m: dict[str, Any]) -> None:
+    m["normalisation"]["std"][2] = 0.0
+
+
+def _negative_std(m: dict[str, Any]) -> None:
+    m["normalisation"]["std"][0] = -1.0
+
+
+def _nan_mean(m: dict[str, Any]) -> None:
+    m["normalisation"]["mean"][1] = float("nan")
+
+
+def _nan_physics(m: dict[str, Any]) -> None:
+    m["physics"]["k"] = float("nan")
+
+
+@pytest.mark.parametrize("weights, meta_edit, match", [
+    (_nan_weight, None, "b1a.weight has non-finite"),
+    (_inf_bias, None, "out.bias has non-finite"),
+    (_wrong_shape, None, r"mid.weight has shape \(64, 127\), the schema needs \(64, 128\)"),
+    (None, _zero_std, "normalisation.std has zero or negative"),
+    (None, _negative_std, "normalisation.std has zero or negative"),
+    (None, _nan_mean, "normalisation.mean has non-finite"),
+    (None, _nan_physics, "physics.k"),
+])
+def test_degenerate_artifact_is_refused_in_one_line(tmp_path: Path, pinn_fit: FitResult,
+                                                    weights: Any, meta_edit: Any,
+                                                    match: str) -> None:
+    from tecctl.surrogate.infer import load_predictor
+
+    out = save_model(pinn_fit, tmp_path / "m")
+    if weights is not None:
+        rewrite_weights(out, weights)
+    if meta_edit is not None:
+        edit_meta(out, meta_edit)
+    for load in (load_model, load_predictor):
+        with pytest.raises(ConfigError, match=match) as exc:
+            load(out)
+        assert "\n" not in str(exc.value) and str(exc.value).startswith(str(out))
+
+
+def test_degenerate_closed_form_artifact_is_refused(tmp_path: Path, dataset: Any) -> None:
+    from tecctl.surrogate.efficient import fit_efficient, load_efficient, save_efficient
+
+    res = fit_efficient(dataset, "arxk", "30%", seed=0)
+    cases = [
+        (lambda a: a["kernel.alpha"].__setitem__(0, np.nan), None, "kernel.alpha has non-finite"),
+        (lambda a: a.update({"kernel.centers": np.ascontiguousarray(a["kernel.centers"][:, :5])}),
+         None, "kernel.centers has shape"),
+        (None, lambda m: m["base"]["std"].__setitem__(1, 0.0), "base.std has zero"),
+        (None, lambda m: m["kernel"]["std"].__setitem__(0, 0.0), "kernel.std has zero"),
+        (None, lambda m: m["kernel"].update(length_scale=0.0), "length_scale"),
+    ]
+    for weights, meta_edit, match in cases:
+        out = save_efficient(res, tmp_path / "m", force=True)
+        if weights is not None:
+            rewrite_weights(out, weights)
+        if meta_edit is not None:
+            edit_meta(out, meta_edit)
+        with pytest.raises(ConfigError, match=match) as exc:
+            load_efficient(out)
+        assert "\n" not in str(exc.value)
+
+
+def test_schema_describes_the_torch_net() -> None:
+    from tecctl.surrogate.schema import NET
+
+    for d_in in (7, 12):
+        net = Surrogate(d_in).net
+        assert {k: tuple(v.shape) for k, v in net.state_dict().items()} == NET.shapes(d_in)
+        assert NET.parameters(d_in) == count_parameters(net)
+    assert NET.hidden == [128, 128, 128, 64]
+
+
 @pytest.mark.parametrize("variant", ["pinn", "physfeat", "nn"])
 def test_numpy_inference_equals_torch(tmp_path: Path, dataset: Any, variant: str,
                                       monkeypatch: pytest.MonkeyPatch) -> None:
