@@ -264,6 +264,8 @@ def test_artifact_roundtrip_without_pickle(tmp_path: Path, pinn_fit: FitResult,
     (lambda m: m.update(tecctl_version="9.9.0"), "tecctl 9.9.0"),
     (lambda m: m.update(format="tecctl-surrogate/0"), "format"),
     (lambda m: m.update(variant="gru"), "variant"),
+    (lambda m: m.pop("normalisation"), "missing keys normalisation"),
+    (lambda m: m.pop("lag_s"), "missing keys lag_s"),
 ])
 def test_mismatched_artifact_is_rejected(tmp_path: Path, pinn_fit: FitResult, edit: Any,
                                          match: str) -> None:

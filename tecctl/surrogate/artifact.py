@@ -49,6 +49,10 @@ from tecctl.surrogate.schema import (
     FORMAT,
     LAYERS,
     META,
+    META_COMMON,
+    META_EFFICIENT,
+    META_IDENTITY,
+    META_PAPER,
     WEIGHT_KEYS,
     WEIGHTS,
 )
@@ -181,8 +185,12 @@ def load_artifact(path: str | Path, expect_features: list[str] | None = None,
         known = variant in VARIANTS or variant in EFFICIENT_VARIANTS
         raise ConfigError(f"{p}: {'a' if known else 'unknown'} model variant {variant!r}"
                           f"{' is not one of ' + ', '.join(kinds) if known else ''}")
-    feats = meta.get("features")
     paper = variant in VARIANTS
+    missing = [k for k in (*META_IDENTITY, *META_COMMON, *(META_PAPER if paper else
+                                                            META_EFFICIENT)) if k not in meta]
+    if missing:
+        raise ConfigError(f"{p / META}: missing keys {', '.join(missing)}; refit it")
+    feats = meta.get("features")
     if paper and feats != feature_names(variant, bool(meta.get("lags", True))):
         raise ConfigError(f"{p}: features {feats} are not what this tecctl computes for a "
                           f"{variant} model; refit it")

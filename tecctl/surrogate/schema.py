@@ -22,12 +22,13 @@ FORMAT = "tecctl-surrogate/1"  # unchanged since the first release: old model di
 WEIGHTS = "model.safetensors"
 META = "meta.json"
 
-# keys every meta.json carries, whatever the model kind (read_meta checks the first group)
+# keys every meta.json carries, whatever the model kind (load_artifact refuses a file without)
 META_IDENTITY = ("format", "tecctl_version", "created")
 META_COMMON = ("module", "variant", "features", "lags", "lag_s", "decimate", "u_mode", "t_amb",
                "physics", "physics_only", "architecture", "training", "budget", "data",
                "metrics", "weights", "weights_sha256", "greybox")
-# the paper's variants add "normalisation"; the closed-form ones "target_stencil", "base", "kernel"
+META_PAPER = ("normalisation",)  # pinn / physfeat / nn
+META_EFFICIENT = ("target_stencil", "base", "kernel")  # arxk / arx / ridge
 
 
 @dataclass(frozen=True)
