@@ -12,6 +12,8 @@ queue — a non-zero code is a :class:`~tecctl.errors.DeviceError`. Only then is
 at most ``retries`` times, then :class:`~tecctl.errors.DriverTimeout`. A garbled digit that still
 reads as a number cannot be detected on such a link; junk that does not parse is.
 
+Reply timeouts run on the driver's clock (the monotonic clock unless one is injected).
+
 pyserial is imported lazily, inside :meth:`AsciiDriver._open_device`.
 """
 
@@ -19,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import re
-import time
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -164,7 +165,7 @@ class AsciiDriver(SerialLink, Driver):
             if len(self._rx) > MAX_LINE:
                 self._rx.clear()
                 raise ReplyError("over-long reply line")
-            if time.monotonic() >= deadline:
+            if self.clock.now() >= deadline:
                 return None
             self._read_chunk(max(1, min(self._ser.in_waiting, MAX_LINE)))
 
@@ -181,7 +182,7 @@ class AsciiDriver(SerialLink, Driver):
         self.stats["resyncs"] += 1
         self._flush_input()
         self._send(self.cmd["identify"])
-        deadline = time.monotonic() + 2 * self.timeout
+        deadline = self.clock.now() + 2 * self.timeout
         while True:
             try:
                 line = self._read_line(deadline)
@@ -212,7 +213,7 @@ class AsciiDriver(SerialLink, Driver):
                     self._check_errors()
             self._send(command)
             try:
-                line = self._read_line(time.monotonic() + self.timeout)
+                line = self._read_line(self.clock.now() + self.timeout)
                 if line is None:
                     last = f"no reply within {self.timeout:g} s"
                     continue

@@ -14,6 +14,9 @@ within ``timeout`` more, :meth:`read` raises :class:`~tecctl.errors.DriverTimeou
 raises :class:`~tecctl.errors.DeviceError` with the meaning from the DBC; a failed sensor reads
 as NaN, which the base driver turns into a limit trip.
 
+Every age and timeout is measured on the driver's clock: the monotonic clock unless one is injected
+(a virtual clock needs a bus that advances it while the driver waits, as the tests' bus does).
+
 python-can and cantools are imported lazily, inside :meth:`CanDriver._open_device`.
 """
 
@@ -21,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar
@@ -125,7 +127,7 @@ class CanDriver(Driver):
         try:
             self._command.update(CurrentSetpoint=0.0, OutputEnable=0, ClearFault=0)
             self._send_command()
-            self._wait_status(time.monotonic() + max(self.timeout, 0.05))
+            self._wait_status(self.clock.now() + max(self.timeout, 0.05))
             if self._latest is None:
                 raise DriverInitError(f"no status frame (0x{self.status_id:03X}) from CAN node "
                                       f"{self.node} within {self.timeout:g} s")
@@ -157,7 +159,7 @@ class CanDriver(Driver):
             self._bus.send(msg, timeout=self.timeout)
         except (can.CanError, OSError) as exc:
             raise DriverOperationError(f"CAN send to node {self.node} failed: {exc}") from None
-        self._last_sent = time.monotonic()
+        self._last_sent = self.clock.now()
         self.stats["command_frames"] += 1
 
     def _take(self, msg: Any) -> None:
@@ -181,7 +183,7 @@ class CanDriver(Driver):
             self.stats["lost_status_frames"] += gap - 1
         self._last_counter = counter
         self._latest = sig
-        self._latest_rx = time.monotonic()
+        self._latest_rx = self.clock.now()
         self._latest_fresh = True
         self.stats["status_frames"] += 1
 
@@ -201,7 +203,7 @@ class CanDriver(Driver):
         self._drain()
         try:
             while not self._latest_fresh:
-                left = deadline - time.monotonic()
+                left = deadline - self.clock.now()
                 if left <= 0:
                     return
                 msg = self._bus.recv(timeout=left)
@@ -214,7 +216,7 @@ class CanDriver(Driver):
     def _set_output(self, on: bool) -> None:
         self._command["OutputEnable"] = 1 if on else 0
         self._send_command()
-        self._enabled_at = time.monotonic() if on else math.inf
+        self._enabled_at = self.clock.now() if on else math.inf
 
     def _set_current(self, amps: float) -> None:
         self._command["CurrentSetpoint"] = round(amps, 3)
@@ -225,15 +227,15 @@ class CanDriver(Driver):
         self._send_command()
 
     def _read(self) -> Sample:
-        if time.monotonic() - self._last_sent >= KEEPALIVE_S:
+        if self.clock.now() - self._last_sent >= KEEPALIVE_S:
             self._send_command()  # keep the board's watchdog fed even if the setpoint is held
         self._drain()
         # the newest status is used while it is younger than the timeout (a 100 Hz loop must
         # not block on the board's 10 ms frame phase); an older one waits for a fresh frame
-        if self._latest is None or time.monotonic() - self._latest_rx > self.timeout:
+        if self._latest is None or self.clock.now() - self._latest_rx > self.timeout:
             self._latest_fresh = False
-            self._wait_status(time.monotonic() + self.timeout)
-        now = time.monotonic()
+            self._wait_status(self.clock.now() + self.timeout)
+        now = self.clock.now()
         if self._latest is None or now - self._latest_rx > self.timeout:
             raise DriverTimeout(f"no fresh status frame (0x{self.status_id:03X}) from CAN node "
                                 f"{self.node} within {self.timeout:g} s")

@@ -9,6 +9,9 @@ tecctl's current limit into the board's Current Limitation (2030); every cycle i
 Current (50001, RAM only: it does not wear flash) and reads Object Temperature (1000) and Actual
 Output Current (1020). Output Stage Enable (2010) is 1 while a run is on and 0 on every way out.
 
+Reply timeouts run on the driver's clock: the monotonic clock unless one is injected (a virtual
+clock needs a link that advances it while the driver waits, as the tests' ``script://`` port does).
+
 Every reply is checked: the start character, the address, the sequence number (a stale reply to an
 earlier try is discarded), the CRC (for an acknowledge: the CRC of *our* request). A lost or
 corrupt reply is retried with a fresh sequence number, at most ``retries`` times, then
@@ -26,10 +29,8 @@ pyserial is imported lazily, inside :meth:`MeComDriver._open_device`.
 from __future__ import annotations
 
 import logging
-import math
 import random
 import struct
-import time
 from typing import Any, ClassVar, Literal
 
 from tecctl.clock import Clock
@@ -270,7 +271,7 @@ class MeComDriver(SerialLink, Driver):
             if len(self._rx) >= _IDENT_LEN:
                 self._rx.clear()
                 raise FrameError("over-long reply without CR")
-            if time.monotonic() >= deadline:
+            if self.clock.now() >= deadline:
                 return None
             want = next(n for n in _FRAME_LENGTHS if n > len(self._rx)) - len(self._rx)
             self._read_chunk(want)
@@ -297,7 +298,7 @@ class MeComDriver(SerialLink, Driver):
             frame = build_frame(self.address, seq, payload)
             req_crc = int(frame[-5:-1], 16)
             self._write_bytes(frame)
-            deadline = time.monotonic() + self.timeout
+            deadline = self.clock.now() + self.timeout
             try:
                 while True:
                     reply = self._read_frame(deadline)
@@ -342,10 +343,8 @@ class MeComDriver(SerialLink, Driver):
     def _read(self) -> Sample:
         tc = self.read_float(OBJECT_TEMPERATURE)
         t = self.clock.now()
-        current = self.read_float(ACTUAL_CURRENT)
-        if not math.isfinite(current):
-            raise DriverOperationError(f"board reports a non-finite output current ({current})")
-        return Sample(t=t, tc=tc, current=current)
+        # a non-finite reading is returned as it is: the base class trips on it (output off)
+        return Sample(t=t, tc=tc, current=self.read_float(ACTUAL_CURRENT))
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "port": self.port, "address": self.address,

@@ -71,7 +71,8 @@ class SerialLink:
             self._ser = None
 
     def _lost(self, exc: BaseException) -> DriverOperationError:
-        self._link_lost = str(exc) or type(exc).__name__
+        # one line whatever the OS or pyserial put in the message
+        self._link_lost = " ".join(str(exc).split()) or type(exc).__name__
         return DriverOperationError(f"link to {self.link_name} on {self.port} lost: "
                                     f"{self._link_lost}")
 

@@ -1,9 +1,11 @@
 """Shared fixtures: a pinned, colourless terminal and a clean ``TECCTL_*`` environment, so the CLI
-renders the same on every machine and no user setting leaks into a test."""
+renders the same on every machine and no user setting leaks into a test; and the virtual links
+(``script://`` serial ports, the ``tecctl-clocked`` CAN interface) every driver test may use."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 
 import pytest
 
@@ -29,3 +31,11 @@ def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
     for key, value in {**TERMINAL, **RECORD_OFF}.items():
         monkeypatch.setenv(key, value)
     monkeypatch.delenv("FORCE_COLOR", raising=False)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _virtual_links() -> Iterator[None]:
+    from virtual_boards import virtual_links  # tests/ is on sys.path; imports pyserial, python-can
+
+    with virtual_links():
+        yield

@@ -93,6 +93,11 @@ class CanBoard:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
+    @property
+    def next_status_due(self) -> float:
+        """When (on the board's clock) the next status frame goes out."""
+        return self._next_status
+
     # -- one step ----------------------------------------------------------------------------
     def poll(self, wait: float = 0.0) -> None:
         """Handle received commands (waiting up to ``wait`` s for the first), run the watchdog,
