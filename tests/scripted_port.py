@@ -151,7 +151,9 @@ class ScriptSerial(serial.SerialBase):  # type: ignore[misc]
     def read(self, size: int = 1) -> bytes:
         if not self.is_open:
             raise serial.PortNotOpenError()
-        self.peer.fill(self._rx, size, self.timeout or 0.0)
+        if self.timeout is None:  # pyserial: block until size bytes; in virtual time: forever
+            raise AssertionError("a script:// port needs a read timeout")
+        self.peer.fill(self._rx, size, self.timeout)
         data = bytes(self._rx[:size])
         del self._rx[:size]
         return data

@@ -4,14 +4,14 @@ the emulator on an injected clock, and hypothesis fuzzing of the reply parsers."
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
 from typing import Any
 
 import pytest
 import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scripted_port import PEERS, Script, script_urls
+from scripted_port import PEERS, BoardLink, Script
 
 from tecctl.clock import VirtualClock
 from tecctl.errors import ConfigError, DeviceError, DriverTimeout
@@ -23,21 +23,16 @@ from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
 IDN = b"Arroyo Instruments,5305 TECSource,SN1,1.0\r\n"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _handler() -> Iterator[None]:
-    with script_urls():
-        yield
-
-
 OPEN = [(b"*IDN?\n", IDN), (b"*CLS\n", None), (b"TEC:OUT 0\n", None), (b"TEC:MODE:ITE\n", None),
         (b"TEC:ITE 0.0000\n", None), (b"ERR?\n", b"0\r\n"),
         (b"TEC:LIM:ITE 1.500\n", None), (b"ERR?\n", b"0\r\n")]
 
 
 def scripted(name: str, pairs: list[tuple[bytes, bytes | None]], **kw: Any) -> tuple[Script, Any]:
-    s = Script(pairs)
+    clock = VirtualClock()  # a lost reply times out in virtual time
+    s = Script(pairs, clock)
     PEERS[name] = s
-    return s, ascii_drv.AsciiDriver(port=f"script://{name}", timeout=0.05,
+    return s, ascii_drv.AsciiDriver(port=f"script://{name}", timeout=0.05, clock=clock,
                                     limits=Limits(current_a=1.5), **kw)
 
 
@@ -121,14 +116,15 @@ def test_table_validation() -> None:
 def test_driver_against_emulator_on_injected_clock() -> None:
     clock = VirtualClock()
     board = PlantBoard(module="SN0002", clock=clock, noise=False)
-    PEERS["emu"] = ArroyoBoard(board)
+    PEERS["emu"] = BoardLink(ArroyoBoard(board))
     d = ascii_drv.AsciiDriver(port="script://emu", clock=clock, limits=Limits(current_a=1.0))
     with d:
         d.enable_output()
         t0 = d.read().tc
         d.set_current(-1.0)  # negative cools
-        clock.advance(20.0)
-        s = d.read()
+        for _ in range(40):  # a host polling at 2 Hz keeps the board's watchdog fed
+            clock.advance(0.5)
+            s = d.read()
         assert s.current == pytest.approx(-1.0)
         assert s.tc < t0 - 0.5
     assert not board.output_on
@@ -148,25 +144,45 @@ def test_emulator_error_fault_swallows_the_query() -> None:
 
 @settings(max_examples=300, deadline=None)
 @given(st.text(max_size=30))
-def test_fuzz_number_parser(text: str) -> None:
+def test_fuzz_number_parser_takes_exactly_plain_numbers(text: str) -> None:
+    """Whatever it accepts is one plain decimal number (no ``1_0``, ``0x1``, ``infinity``, or
+    junk around it) and reads as Python reads it; everything else is a ReplyError."""
     try:
         v = ascii_drv.parse_number(text)
     except ascii_drv.ReplyError:
+        core = text.strip()
+        assert not (core and set(core) <= set("0123456789") and len(core) < 20)
         return
-    assert isinstance(v, float)
+    core = text.strip()
+    assert "_" not in core and "x" not in core.lower() and "infinity" not in core.lower()
+    want = float(core)
+    assert v == want or (math.isnan(v) and math.isnan(want))
+
+
+@given(st.floats(allow_nan=False, allow_infinity=True), st.sampled_from(["{:.4f}", "{!r}", "{:e}",
+                                                                         "{:+.3f}", "{:g}"]))
+def test_number_parser_reads_what_a_board_prints(x: float, fmt: str) -> None:
+    text = fmt.format(x)
+    assert ascii_drv.parse_number(f" {text}\r") == float(text)
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=80))
 def test_fuzz_reply_lines_never_crash_the_driver(data: bytes) -> None:
-    PEERS["fuzz"] = Script([(b"TEC:T?\n", data)])
-    d = ascii_drv.AsciiDriver(port="script://fuzz", timeout=0.001, retries=0)
-    d._ser = serial.serial_for_url("script://fuzz")
+    """Any bytes: a value comes only from a complete first line that is a number; anything
+    else is a ReplyError or a timeout."""
+    clock = VirtualClock()
+    PEERS["fuzz"] = Script([(b"TEC:T?\n", data)], clock)
+    d = ascii_drv.AsciiDriver(port="script://fuzz", timeout=0.001, retries=0, clock=clock)
+    d._ser = serial.serial_for_url("script://fuzz", timeout=0.001)
     try:
         v = d._query("TEC:T?", ascii_drv.parse_number)
     except (ascii_drv.ReplyError, DriverTimeout):
         return
-    assert isinstance(v, float)
+    line, sep, _ = data.partition(b"\n")
+    assert sep and len(line) <= ascii_drv.MAX_LINE
+    want = float(line.decode("ascii").strip())
+    assert v == want or (math.isnan(v) and math.isnan(want))
 
 
 @settings(max_examples=200, deadline=None)

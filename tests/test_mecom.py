@@ -5,14 +5,12 @@ against the emulator with an injected clock, and hypothesis fuzzing of the reply
 from __future__ import annotations
 
 import binascii
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
-import serial
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scripted_port import PEERS, Script, script_urls
+from scripted_port import PEERS, BoardLink, Script
 
 from tecctl.clock import VirtualClock
 from tecctl.errors import DeviceError, DriverInitError, DriverOperationError, DriverTimeout
@@ -140,13 +138,7 @@ def test_emulator_ignores_bad_crc_other_address_and_broadcast(emu: MeComBoard) -
     assert emu.board.output_on  # the broadcast was executed
 
 
-# -- scripted protocol tests ------------------------------------------------------------------
-@pytest.fixture(autouse=True, scope="module")
-def _script_handler() -> Iterator[None]:
-    with script_urls():
-        yield
-
-
+# -- scripted protocol tests (script:// is registered in conftest) ----------------------------
 def ident(seq: int) -> bytes:
     return value(seq, "TEC-1091 scripted   ")
 
@@ -164,10 +156,11 @@ def open_script(seq: int = 0x15AA) -> list[tuple[bytes, bytes | None]]:
 
 
 def scripted(name: str, pairs: list[tuple[bytes, bytes | None]], **kw: Any) -> tuple[Script, Any]:
-    s = Script(pairs)
+    clock = VirtualClock()  # a lost reply times out in virtual time
+    s = Script(pairs, clock)
     PEERS[name] = s
     d = mecom.MeComDriver(port=f"script://{name}", sequence_start=0x15AA, timeout=0.05,
-                          limits=Limits(current_a=1.5), **kw)
+                          limits=Limits(current_a=1.5), clock=clock, **kw)
     return s, d
 
 
@@ -241,8 +234,10 @@ def test_scripted_silence_is_a_timeout_after_bounded_retries() -> None:
     s, d = scripted("silent", open_script() + [(req(seq + k, "?VR03E801"), None)
                                                 for k in range(3)])
     d.open()
+    t0 = d.clock.now()
     with pytest.raises(DriverTimeout, match="after 3 tries"):
         d.read_float(1000)
+    assert d.clock.now() - t0 == pytest.approx(3 * 0.05)  # each try waited its timeout
     d._open = False
     s.assert_done()
 
@@ -267,7 +262,7 @@ def test_missing_port_and_unopenable_port() -> None:
 def test_driver_against_emulator_positive_current_heats() -> None:
     clock = VirtualClock()
     board = PlantBoard(module="SN0001", clock=clock, noise=False)
-    PEERS["emu"] = MeComBoard(board)
+    PEERS["emu"] = BoardLink(MeComBoard(board))
     d = mecom.MeComDriver(port="script://emu", clock=clock, limits=Limits(current_a=1.0))
     with d:
         assert board.limit_a == pytest.approx(1.0)
@@ -275,8 +270,9 @@ def test_driver_against_emulator_positive_current_heats() -> None:
         d.enable_output()
         t0 = d.read().tc
         assert d.set_current(3.0) == 1.0  # clamped to the limit
-        clock.advance(20.0)
-        s = d.read()
+        for _ in range(40):  # a host polling at 2 Hz keeps the board's watchdog fed
+            clock.advance(0.5)
+            s = d.read()
         assert s.current == pytest.approx(1.0)
         assert s.tc > t0 + 0.5
         assert board.output_on
@@ -285,24 +281,30 @@ def test_driver_against_emulator_positive_current_heats() -> None:
 
 def test_link_lost_mid_run_is_an_operation_error_and_close_still_releases() -> None:
     clock = VirtualClock()
-    emu = MeComBoard(PlantBoard(clock=clock),
-                     faults=FaultPlan.parse(["disconnect@9"]))
-
-    class Dropping:
-        def feed(self, data: bytes) -> list[Any]:
-            outs = emu.feed(data)
-            if any(o.disconnect for o in outs):
-                raise serial.SerialException("socket disconnected")
-            return outs
-
-    PEERS["drop"] = Dropping()
+    emu = MeComBoard(PlantBoard(clock=clock), faults=FaultPlan.parse(["disconnect@9"]))
+    PEERS["drop"] = BoardLink(emu)
     d = mecom.MeComDriver(port="script://drop", clock=clock)
     d.open()
-    d.enable_output()
-    with pytest.raises(DriverOperationError, match="lost"):
-        d.read()
+    d.enable_output()  # request 8
+    with pytest.raises(DriverOperationError, match="lost: socket disconnected"):
+        d.read()  # request 9: the board drops the link instead of answering
     d.close()
-    assert not d.is_open
+    assert not d.is_open and emu.requests == 9  # close did not wait on the dead link
+
+
+def test_delayed_reply_is_discarded_as_stale_and_the_retry_answers() -> None:
+    """A reply later than the timeout arrives during the retry, is recognised by its sequence
+    number and dropped; the retry's own reply (queued behind it on the wire) is taken."""
+    clock = VirtualClock()
+    emu = MeComBoard(PlantBoard(clock=clock, noise=False), faults=FaultPlan.parse(["delay@8"],
+                     delay_s=0.08))
+    PEERS["late"] = BoardLink(emu)
+    d = mecom.MeComDriver(port="script://late", clock=clock, timeout=0.05)
+    with d:
+        t0 = clock.now()
+        assert d.read_float(1010) == 25.0  # request 8 (late: open sends 7), then 9
+        assert clock.now() - t0 == pytest.approx(0.08)
+        assert (d.stats["retried"], d.stats["stale_replies"]) == (1, 1)
 
 
 # -- fuzzing ----------------------------------------------------------------------------------
