@@ -1,18 +1,20 @@
-"""The driver layer: one contract every driver must honour, the sim driver, and the registry.
+"""The driver layer: one contract every built-in driver honours, the sim driver, and the registry.
 
-The contract suite runs over ``DRIVER_CASES``: every driver that can be built without hardware
-(the simulator today; the MeCom, ASCII and CAN drivers join with their board emulators — add a
-:class:`DriverCase` whose ``make`` wires the driver to its emulator, and whose ``board_output_on``
-asks the *emulated board* whether its output stage is live).
+The contract suite runs over ``BENCHES``: the simulator, and the MeCom, ASCII and CAN drivers each
+against its board emulator (:mod:`virtual_boards`: MeCom and ASCII behind a ``script://`` pyserial
+port, CAN on a python-can virtual bus), all on one virtual clock — no sockets, threads or sleeps.
+A :class:`Bench` asks the *board* (the emulated output stage, or the simulated plant) what it is
+doing, beyond the host's bookkeeping: whether its output is live, the limit written into it, the
+current it was commanded and the current it drives.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 import textwrap
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 from typer.testing import CliRunner
+from virtual_boards import Rig, make_rig
 
 from tecctl.clock import VirtualClock
 from tecctl.errors import (
@@ -33,117 +36,273 @@ from tecctl_drivers import registry
 from tecctl_drivers.base import Driver, Limits, Sample
 from tecctl_drivers.sim import SimDriver
 
+#: what each link carries of a current: CAN 1 mA, ASCII 4 decimals, MeCom FLOAT32, sim exact
+CURRENT_TOL = {"sim": 1e-12, "mecom": 1e-6, "ascii": 1e-4, "can": 1e-3}
+SETTLE_S = 0.3  # between a command and the reading that shows it (< every board's watchdog)
 
-@dataclass
-class DriverCase:
+
+class Bench:
+    """A board and the driver for it; the simulator's bench reads the plant."""
+
     name: str
-    #: build a closed driver on a virtual clock; keyword arguments go to the driver (``limits``)
-    make: Callable[..., Driver]
-    #: whether the board (or plant) itself has its output stage on, beyond the host's bookkeeping
-    board_output_on: Callable[[Driver], bool]
-    #: how long to let the virtual clock run between a command and a reading
-    settle_s: float = 0.5
+    #: the host's clock (the driver's)
+    clock: VirtualClock
+    #: seconds after which the board's own watchdog turns the output off (None: no link)
+    watchdog_s: float | None
+
+    def driver(self, **kw: Any) -> Driver:
+        raise NotImplementedError
+
+    def settle(self, seconds: float) -> None:
+        """Let ``seconds`` pass with the host silent."""
+        raise NotImplementedError
+
+    def output_live(self) -> bool:
+        """The board's output stage is on, or drives a current."""
+        raise NotImplementedError
+
+    def hw_limit(self) -> float | None:
+        """The current limit in the board's own register (None: the board has none)."""
+        raise NotImplementedError
+
+    def board_command(self) -> float:
+        """The current the board's output stage was last commanded."""
+        raise NotImplementedError
+
+    def actual_current(self) -> float:
+        """The current the board drives."""
+        raise NotImplementedError
+
+    def weaken_stage(self) -> None:
+        """From now on the board drives less than it is commanded (at most 0.3 A)."""
+        raise NotImplementedError
+
+    def fail_sensor(self) -> None:
+        """The cold-side sensor fails: its readings are NaN."""
+        raise NotImplementedError
+
+    def unplug(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
 
 
-def _make_sim(**kw: Any) -> Driver:
-    return SimDriver(preset="butterfly", module="SN0001", clock=VirtualClock(), **kw)
+class SimBench(Bench):
+    name = "sim"
+    watchdog_s = None
+
+    def __init__(self) -> None:
+        self.clock = VirtualClock()
+        self.sim: SimDriver | None = None
+
+    def driver(self, **kw: Any) -> Driver:
+        self.sim = SimDriver(preset="butterfly", module="SN0001", clock=self.clock, **kw)
+        return self.sim
+
+    def _d(self) -> SimDriver:
+        assert self.sim is not None
+        return self.sim
+
+    def settle(self, seconds: float) -> None:
+        self.clock.advance(seconds)
+
+    def output_live(self) -> bool:
+        return self._d()._output or self._d().applied_current() != 0.0
+
+    def hw_limit(self) -> float | None:
+        return None
+
+    def board_command(self) -> float:
+        return self._d()._command
+
+    def actual_current(self) -> float:
+        return self._d().applied_current()
+
+    def weaken_stage(self) -> None:
+        self._d().current_disturbance = -0.2  # with the 0.5 A the tests command
+
+    def fail_sensor(self) -> None:
+        self._d().noise_k = math.nan
+
+    def unplug(self) -> None:
+        pytest.skip("the simulator has no link to lose")
 
 
-def _sim_output_on(d: Driver) -> bool:
-    assert isinstance(d, SimDriver)
-    return d._output or d.applied_current() != 0.0
+class RigBench(Bench):
+    def __init__(self, kind: str) -> None:
+        self.rig: Rig = make_rig(kind)
+        self.name, self.clock = kind, self.rig.clock
+        self.watchdog_s = self.rig.plant.watchdog_s
+
+    def driver(self, **kw: Any) -> Driver:
+        return self.rig.driver(**kw)
+
+    def settle(self, seconds: float) -> None:
+        self.rig.settle(seconds)
+
+    def output_live(self) -> bool:
+        return self.rig.output_live()
+
+    def hw_limit(self) -> float | None:
+        return self.rig.plant.limit_a
+
+    def board_command(self) -> float:
+        return self.rig.plant.command_a
+
+    def actual_current(self) -> float:
+        return self.rig.plant.applied_current()
+
+    def weaken_stage(self) -> None:
+        self.rig.plant.hw_limit_a = 0.3
+
+    def fail_sensor(self) -> None:
+        self.rig.plant.sensor_fault = "nan"
+
+    def unplug(self) -> None:
+        self.rig.unplug()
+
+    def close(self) -> None:
+        self.rig.close()
 
 
-DRIVER_CASES = [
-    DriverCase("sim", _make_sim, _sim_output_on),
-]
+BENCHES: dict[str, Callable[[], Bench]] = {
+    "sim": SimBench,
+    "mecom": lambda: RigBench("mecom"),
+    "ascii": lambda: RigBench("ascii"),
+    "can": lambda: RigBench("can"),
+}
 
 
-@pytest.fixture(params=DRIVER_CASES, ids=lambda c: c.name)
-def case(request: pytest.FixtureRequest) -> DriverCase:
-    c: DriverCase = request.param
-    return c
+def test_every_builtin_driver_is_on_a_bench() -> None:
+    assert set(BENCHES) == set(registry.BUILTIN_DRIVERS)
 
 
-def _advance(d: Driver, s: float) -> None:
-    clock = d.clock
-    assert isinstance(clock, VirtualClock)
-    clock.advance(s)
+@pytest.fixture(params=list(BENCHES))
+def bench(request: pytest.FixtureRequest) -> Iterator[Bench]:
+    b = BENCHES[request.param]()
+    try:
+        yield b
+    finally:
+        b.close()
 
 
-def _assert_off(case: DriverCase, d: Driver) -> None:
+def _assert_off(bench: Bench, d: Driver) -> None:
     assert not d.output_enabled
     assert d.setpoint == 0.0
-    assert not case.board_output_on(d)
+    assert not bench.output_live(), "the board's output was left on"
+
+
+def _approx_current(bench: Bench, amps: float) -> Any:
+    return pytest.approx(amps, abs=CURRENT_TOL[bench.name])
 
 
 # ----------------------------------------------------------------------------------- contract
-def test_case_is_registered(case: DriverCase) -> None:
-    assert case.name in registry.available_drivers()
-    assert isinstance(case.make(), registry.get_driver_class(case.name))
+def test_bench_builds_the_registered_driver(bench: Bench) -> None:
+    assert isinstance(bench.driver(), registry.get_driver_class(bench.name))
 
 
-def test_normal_exit_disables_output(case: DriverCase) -> None:
-    d = case.make()
+def test_normal_exit_disables_output(bench: Bench) -> None:
+    d = bench.driver()
     with d as opened:
         assert opened is d and d.is_open
         d.enable_output()
         d.set_current(0.5)
-        _advance(d, case.settle_s)
+        bench.settle(SETTLE_S)
         s = d.read()
         assert isinstance(s, Sample)
-        assert np.isfinite(s.tc) and s.current == pytest.approx(0.5)
-        assert d.output_enabled and case.board_output_on(d)
+        assert np.isfinite(s.tc) and s.current == _approx_current(bench, 0.5)
+        assert d.output_enabled and bench.output_live()
     assert not d.is_open
-    _assert_off(case, d)
+    _assert_off(bench, d)
 
 
 @pytest.mark.parametrize("exc_type", [RuntimeError, KeyboardInterrupt])
-def test_exception_and_ctrl_c_disable_output(case: DriverCase, exc_type: type[BaseException]
+def test_exception_and_ctrl_c_disable_output(bench: Bench, exc_type: type[BaseException]
                                              ) -> None:
-    d = case.make()
+    d = bench.driver()
     with pytest.raises(exc_type), d:
         d.enable_output()
         d.set_current(-0.8)
-        _advance(d, case.settle_s)
+        bench.settle(SETTLE_S)
         d.read()
+        assert bench.output_live()
         raise exc_type("boom")
     assert not d.is_open
-    _assert_off(case, d)
+    _assert_off(bench, d)
 
 
-def test_limit_trip_disables_output_immediately(case: DriverCase) -> None:
-    d = case.make(limits=Limits(tc_min_c=-200.0, tc_max_c=-199.0))  # every reading is outside
+def test_reading_outside_the_tc_window_trips_and_disables_at_once(bench: Bench) -> None:
+    d = bench.driver(limits=Limits(tc_min_c=-200.0, tc_max_c=-199.0))  # every reading is outside
     with pytest.raises(LimitTrip, match="outside the window"), d:
         d.enable_output()
         d.set_current(0.3)
-        _advance(d, case.settle_s)
+        bench.settle(SETTLE_S)
         try:
             d.read()
         finally:
-            _assert_off(case, d)  # already off before the context exits
-    _assert_off(case, d)
+            _assert_off(bench, d)  # already off before the context exits
+    _assert_off(bench, d)
     assert issubclass(LimitTrip, TecctlError)
 
 
-@pytest.mark.parametrize("limit", [1.5, 0.4])
-def test_current_commands_are_clamped(case: DriverCase, limit: float) -> None:
-    d = case.make(limits=Limits(current_a=limit))
-    with d:
+def test_non_numeric_reading_trips_and_disables_at_once(bench: Bench) -> None:
+    d = bench.driver()
+    with pytest.raises(LimitTrip, match="non-numeric"), d:
         d.enable_output()
-        assert d.set_current(0.1) == pytest.approx(0.1)
-        assert d.set_current(5.0) == pytest.approx(limit)
-        _advance(d, case.settle_s)
-        assert abs(d.read().current) <= limit + 1e-9
-        assert d.set_current(-5.0) == pytest.approx(-limit)
-        assert d.setpoint == pytest.approx(-limit)
+        d.set_current(0.3)
+        bench.settle(SETTLE_S)
+        assert math.isfinite(d.read().tc)
+        bench.fail_sensor()
+        bench.settle(SETTLE_S)
+        try:
+            d.read()
+        finally:
+            _assert_off(bench, d)
+    _assert_off(bench, d)
+
+
+@pytest.mark.parametrize("limit", [1.5, 0.4])
+def test_current_is_clamped_and_the_limit_written_to_the_board(bench: Bench, limit: float
+                                                               ) -> None:
+    d = bench.driver(limits=Limits(current_a=limit))
+    with d:
+        hw = bench.hw_limit()
+        assert hw is None or hw == _approx_current(bench, limit), "limit not written to the board"
+        d.enable_output()
+        d.set_current(0.1)
+        assert bench.board_command() == _approx_current(bench, 0.1)
+        d.set_current(5.0)
+        assert bench.board_command() == _approx_current(bench, limit)  # what the board got
+        bench.settle(SETTLE_S)
+        assert bench.actual_current() == _approx_current(bench, limit)
+        assert d.read().current == _approx_current(bench, limit)
+        d.set_current(-5.0)
+        assert bench.board_command() == _approx_current(bench, -limit)
         assert d.clamped_commands == 2
         with pytest.raises(ValueError, match="finite"):
             d.set_current(float("nan"))
+        assert bench.board_command() == _approx_current(bench, -limit)  # nothing was sent
 
 
-def test_closed_driver_refuses_io(case: DriverCase) -> None:
-    d = case.make()
+def test_read_reports_the_current_the_board_drives(bench: Bench) -> None:
+    d = bench.driver()
+    with d:
+        d.set_current(0.5)  # commanded, but the output stage is off
+        bench.settle(SETTLE_S)
+        assert d.read().current == _approx_current(bench, 0.0) == bench.actual_current()
+        d.enable_output()
+        bench.weaken_stage()  # the board drives less than the 0.5 A commanded
+        d.set_current(0.5)
+        bench.settle(SETTLE_S)
+        s = d.read()
+        assert bench.actual_current() == pytest.approx(0.3)
+        assert s.current == _approx_current(bench, 0.3)
+        assert d.setpoint == 0.5
+
+
+def test_closed_driver_refuses_io(bench: Bench) -> None:
+    d = bench.driver()
     with pytest.raises(DriverError, match="not open"):
         d.read()
     with d:
@@ -154,19 +313,64 @@ def test_closed_driver_refuses_io(case: DriverCase) -> None:
     d.close()  # closing twice is harmless
 
 
-def test_reopen_after_close(case: DriverCase) -> None:
-    d = case.make()
-    with d:
-        pass
+def test_reopen_after_close(bench: Bench) -> None:
+    d = bench.driver(limits=Limits(current_a=0.7))
     with d:
         d.enable_output()
-        _advance(d, case.settle_s)
-        assert np.isfinite(d.read().tc)
-    _assert_off(case, d)
+        d.set_current(0.7)
+    with d:
+        hw = bench.hw_limit()
+        assert hw is None or hw == _approx_current(bench, 0.7)
+        d.enable_output()
+        d.set_current(-0.4)
+        bench.settle(SETTLE_S)
+        s = d.read()
+        assert np.isfinite(s.tc) and s.current == _approx_current(bench, -0.4)
+    _assert_off(bench, d)
 
 
-def test_describe_names_the_driver(case: DriverCase) -> None:
-    assert case.make().describe()["driver"] == case.name
+def test_describe_is_json_and_names_the_driver(bench: Bench) -> None:
+    d = bench.driver()
+    described = [d.describe()]
+    with d:
+        described.append(d.describe())
+    described.append(d.describe())
+    for desc in described:
+        assert json.loads(json.dumps(desc, allow_nan=False))["driver"] == bench.name
+
+
+def test_lost_link_is_one_line_driver_error_and_the_board_watchdog_ends_it(bench: Bench
+                                                                          ) -> None:
+    d = bench.driver()
+    with pytest.raises(DriverError) as info, d:
+        d.enable_output()
+        d.set_current(0.5)
+        bench.settle(SETTLE_S)
+        d.read()
+        bench.unplug()
+        d.read()
+    assert not isinstance(info.value, LimitTrip)
+    assert len(str(info.value).splitlines()) == 1 and str(info.value).strip(), str(info.value)
+    assert not d.is_open  # close released the port despite the dead link
+    assert bench.watchdog_s is not None
+    bench.settle(bench.watchdog_s + 0.1)  # the host cannot reach the board; its watchdog can
+    assert not bench.output_live()
+
+
+@pytest.mark.xfail(strict=True, reason="Driver.disable_output sets _enabled = False only after "
+                   "_set_output(False) returns; over a dead link that raises, so a closed driver "
+                   "still reports output_enabled (a fix for the base class, tecctl/driver.py)")
+@pytest.mark.parametrize("kind", ["mecom", "ascii", "can"])
+def test_closed_driver_over_a_dead_link_does_not_report_its_output_enabled(kind: str) -> None:
+    bench = RigBench(kind)
+    try:
+        d = bench.driver()
+        with d:
+            d.enable_output()
+            bench.unplug()
+        assert not d.output_enabled
+    finally:
+        bench.close()
 
 
 # ---------------------------------------------------------------------------- base-class guards
@@ -215,6 +419,12 @@ def test_reported_overcurrent_trips() -> None:
 
 
 # ------------------------------------------------------------------------------------ sim driver
+def _advance(d: Driver, s: float) -> None:
+    clock = d.clock
+    assert isinstance(clock, VirtualClock)
+    clock.advance(s)
+
+
 def test_sim_positive_current_heats_the_cold_side() -> None:
     readings = {}
     for amps in (0.5, -0.5):

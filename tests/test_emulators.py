@@ -1,6 +1,7 @@
 """End to end through the emulators: ``tecctl emulate`` + ``tecctl excite`` over loopback TCP
-(two processes), a pseudo-terminal, the ASCII protocol and a python-can virtual bus; a contract
-every board driver honours; fault-spec parsing; watchdogs on an injected clock."""
+(two processes), a pseudo-terminal, the ASCII protocol and a python-can virtual bus (the transports, in real time);
+fault-spec parsing; watchdogs on an injected clock. The driver contract over every board is in
+test_drivers.py, on a virtual clock."""
 
 from __future__ import annotations
 
@@ -19,7 +20,6 @@ from tecctl.cli import app
 from tecctl.clock import VirtualClock
 from tecctl.commands.emulate import make_emulator
 from tecctl.errors import ConfigError
-from tecctl_drivers.base import Limits
 from tecctl_drivers.emulators.ascii_emu import ArroyoBoard
 from tecctl_drivers.emulators.board import Fault, FaultPlan, PlantBoard, parse_fault
 from tecctl_drivers.emulators.mecom_emu import MeComBoard
@@ -110,44 +110,6 @@ def test_emulate_rejects_bad_usage() -> None:
     assert r.exit_code == 2 and "does not apply" in r.output
     r = CliRunner().invoke(app, ["emulate", "toaster"])
     assert r.exit_code == 2
-
-
-# -- a contract every board driver honours (python-can test_interface style) ------------------
-@pytest.fixture(params=["mecom", "ascii", "can"])
-def board_driver(request: pytest.FixtureRequest) -> Iterator[tuple[Any, Any]]:
-    from tecctl_drivers.registry import get_driver_class
-
-    name = request.param
-    emu = make_emulator(name, tcp=0, channel=f"tecctl-contract-{name}")
-    cls = get_driver_class(name)
-    link = ({"interface": "virtual", "channel": f"tecctl-contract-{name}"} if name == "can"
-            else {"port": emu["where"]})
-    try:
-        yield cls(limits=Limits(current_a=0.8), timeout=0.2, **link), emu["plant"]
-    finally:
-        emu["stop"]()
-
-
-def test_contract_limit_clamp_and_output_off_on_every_exit(board_driver: tuple[Any, Any]) -> None:
-    import threading
-
-    drv, plant = board_driver
-    with pytest.raises(RuntimeError), drv:
-        drv.enable_output()
-        assert drv.set_current(2.0) == 0.8 and drv.clamped_commands == 1
-        threading.Event().wait(0.05)
-        s = drv.read()
-        assert s.current == pytest.approx(0.8, abs=0.002)
-        assert plant.limit_a == pytest.approx(0.8)  # the board's own limit was written
-        assert 0 < s.tc < 60
-        raise RuntimeError("user code fails mid-run")
-    ev = threading.Event()
-    for _ in range(100):
-        if not plant.output_on:
-            break
-        ev.wait(0.01)
-    assert not plant.output_on and not drv.is_open
-    assert drv.describe()["driver"] == drv.name
 
 
 # -- fault specs and watchdogs ----------------------------------------------------------------

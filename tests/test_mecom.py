@@ -307,6 +307,26 @@ def test_delayed_reply_is_discarded_as_stale_and_the_retry_answers() -> None:
         assert (d.stats["retried"], d.stats["stale_replies"]) == (1, 1)
 
 
+def test_non_finite_current_reading_trips_and_disables() -> None:
+    """A NaN actual current is a reading the base class trips on (output off at once), not an
+    operation error that leaves the stage on until the caller closes."""
+    import math
+
+    from tecctl.errors import LimitTrip
+
+    clock = VirtualClock()
+    emu = MeComBoard(PlantBoard(clock=clock))
+    PEERS["nan-current"] = BoardLink(emu)
+    d = mecom.MeComDriver(port="script://nan-current", clock=clock)
+    with d:
+        d.enable_output()
+        d.set_current(0.5)
+        emu.live[mecom.ACTUAL_CURRENT] = lambda: math.nan
+        with pytest.raises(LimitTrip, match="non-numeric"):
+            d.read()
+        assert not emu.board.output_on and emu.board.command_a == 0.0
+
+
 # -- fuzzing ----------------------------------------------------------------------------------
 VALID = [GOLDEN_VALUE, GOLDEN_ACK, GOLDEN_ERROR, value(0x15AB, "TEC-1091 scripted   ")]
 
