@@ -132,7 +132,6 @@ class AsciiDriver(SerialLink, Driver):
     def _open_device(self) -> None:
         self._open_link(self.baud, self.timeout, "port")
         try:
-            self._ser.reset_input_buffer()
             self.identification = self._query(self.cmd["identify"], lambda s: s.strip())
             if not self.identification:
                 raise DriverInitError(f"empty identification from {self.port}")
@@ -167,7 +166,7 @@ class AsciiDriver(SerialLink, Driver):
                 raise ReplyError("over-long reply line")
             if self.clock.now() >= deadline:
                 return None
-            self._read_chunk(max(1, min(self._ser.in_waiting, MAX_LINE)))
+            self._read_chunk(max(1, min(self._in_waiting(), MAX_LINE)))
 
     def _flush_input(self) -> None:
         self._rx.clear()

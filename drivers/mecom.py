@@ -237,7 +237,6 @@ class MeComDriver(SerialLink, Driver):
     def _open_device(self) -> None:
         self._open_link(self.baud, self.timeout, "MeCom port")
         try:
-            self._ser.reset_input_buffer()
             self.identification = self._request("?IF", "ident").rstrip()
             status = decode_int32(self._request(read_payload(DEVICE_STATUS, self.instance),
                                                 "value"))

@@ -55,9 +55,15 @@ class SerialLink:
     _link_lost: str | None
 
     def _open_link(self, baud: int, timeout: float, what: str) -> None:
+        """Open the port with an empty input (whatever the board sent before is stale)."""
         self._ser = open_serial(self.port, baud, timeout, what)
         self._rx.clear()
         self._link_lost = None
+        try:
+            self._ser.reset_input_buffer()
+        except Exception as exc:
+            self._release()
+            raise self._lost(exc) from None
 
     def _close_device(self) -> None:
         self._release()
@@ -83,6 +89,13 @@ class SerialLink:
         try:
             self._ser.write(data)
         except Exception as exc:  # pyserial raises SerialException / OSError / timeouts
+            raise self._lost(exc) from None
+
+    def _in_waiting(self) -> int:
+        """Bytes the port holds; an unplugged USB adapter fails here (the ioctl's OSError)."""
+        try:
+            return int(self._ser.in_waiting)
+        except Exception as exc:
             raise self._lost(exc) from None
 
     def _read_chunk(self, size: int) -> None:

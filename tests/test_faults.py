@@ -4,25 +4,31 @@ Each case asserts the exit code and a one-line message, that the board's output 
 (by the host where the link allows, by the board's watchdog where it does not), and that the log
 keeps every sample taken so far and is marked incomplete with the reason. Transient faults (one
 lost, corrupt, garbled or late reply; a busy board) are survived by the retries.
+
+The CLI runs in-process against the emulator on a virtual clock (:mod:`virtual_boards`): the
+driver's timeouts, the sweep's and the loop's schedule, the emulator's fault schedule, its delays
+and its watchdog all run on that clock, so each case is the same sequence of requests on every
+run, however loaded the machine (in real time, a starved emulator thread once turned
+``can-error2`` into a status timeout before the fault was due: "the fault never fired").
 """
 
 from __future__ import annotations
 
 import csv
-import itertools
 import json
-import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
 from typer.testing import CliRunner
+from virtual_boards import Rig, make_rig
 
 from tecctl.cli import app
-from tecctl.commands.emulate import make_emulator
 
-_chan = (f"tecctl-faults-{k}" for k in itertools.count())
 OK, DRIVER, TRIP = 0, 3, 4
+WATCHDOG_S = 0.3
 AT = {"mecom": "@16", "ascii": "@8", "can": "@40"}
 
 # (board, fault, expected exit code, text the message must contain)
@@ -50,34 +56,35 @@ MATRIX: list[tuple[str, str, int, str]] = [
 ]
 
 
-def wait_for(pred: Any, timeout: float) -> bool:
-    ev = threading.Event()
-    for _ in range(int(timeout / 0.01)):
-        if pred():
-            return True
-        ev.wait(0.01)
-    return bool(pred())
-
-
-def run_excite(board: str, faults: list[str], out: Path, duration: float = 1.0
-               ) -> tuple[Any, dict[str, Any]]:
-    """``tecctl excite`` in-process against an emulator running in a thread."""
-    chan = next(_chan)
+@contextmanager
+def emulated(board: str, faults: list[str], monkeypatch: pytest.MonkeyPatch) -> Iterator[Rig]:
+    """An emulator with ``faults`` that ``--driver BOARD`` reaches, on one virtual clock."""
     # a late reply just past the 0.1 s request timeout; a status gap well past it on CAN
-    emu = make_emulator(board, tcp=0, faults=faults, fault_delay=0.5 if board == "can" else 0.15,
-                        watchdog=0.3,
-                        channel=chan if board == "can" else None)
+    rig = make_rig(board, faults=faults, fault_delay=0.5 if board == "can" else 0.15,
+                   watchdog=WATCHDOG_S)
+    rig.drive_the_cli(monkeypatch)
     try:
-        link = (["--interface", "virtual", "--channel", chan, "--timeout", "0.1"] if board == "can"
-                else ["--port", emu["where"], "--timeout", "0.1"])
-        result = CliRunner().invoke(app, [
-            "excite", "--driver", board, *link, "--profile", "quick", "--duration",
-            str(duration), "--out", str(out), "--force"])
-        # the output ends disabled: by the host, or by the board's watchdog
-        off = wait_for(lambda: not emu["plant"].output_on, 1.5)
+        yield rig
     finally:
-        emu["stop"]()
-    return result, {"off": off, "plant": emu["plant"], "board": emu["board"]}
+        rig.close()
+
+
+def output_ends_off(rig: Rig) -> bool:
+    """Whether the output is off once the board's watchdog has had its time (the host's close
+    has already run: off by the host, or, over a dead link, by the watchdog)."""
+    rig.settle(WATCHDOG_S + 0.1)
+    return not rig.output_live()
+
+
+def run_excite(board: str, faults: list[str], out: Path, monkeypatch: pytest.MonkeyPatch,
+               duration: float = 1.0) -> tuple[Any, dict[str, Any]]:
+    """``tecctl excite`` in-process against an emulator on a virtual clock."""
+    with emulated(board, faults, monkeypatch) as rig:
+        result = CliRunner().invoke(app, [
+            "excite", "--driver", board, *rig.cli_options, "--timeout", "0.1", "--profile",
+            "quick", "--duration", str(duration), "--out", str(out), "--force"])
+        off = output_ends_off(rig)
+    return result, {"off": off, "plant": rig.plant, "board": rig.board}
 
 
 def read_log(out: Path) -> tuple[dict[str, Any], list[dict[str, str]]]:
@@ -89,9 +96,10 @@ def read_log(out: Path) -> tuple[dict[str, Any], list[dict[str, str]]]:
 
 @pytest.mark.parametrize(("board", "fault", "code", "text"), MATRIX,
                          ids=[f"{b}-{f}" for b, f, _, _ in MATRIX])
-def test_fault_matrix(tmp_path: Path, board: str, fault: str, code: int, text: str) -> None:
+def test_fault_matrix(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, board: str, fault: str,
+                      code: int, text: str) -> None:
     spec = fault.replace("+", AT[board] + "+") if fault.endswith("+") else fault + AT[board]
-    result, st = run_excite(board, [spec], tmp_path / "log")
+    result, st = run_excite(board, [spec], tmp_path / "log", monkeypatch)
     out = result.output
     assert result.exit_code == code, out
     assert st["off"], "the board's output was left on"
@@ -110,22 +118,22 @@ def test_fault_matrix(tmp_path: Path, board: str, fault: str, code: int, text: s
     assert "Traceback" not in out
 
 
-def test_host_killed_watchdog_turns_output_off(tmp_path: Path) -> None:
+def test_host_killed_watchdog_turns_output_off() -> None:
     """The host stops commanding with the output on (as if killed): the board turns it off."""
-    from tecctl_drivers.mecom import MeComDriver
-
-    emu = make_emulator("mecom", tcp=0, watchdog=0.2)
+    rig = make_rig("mecom", watchdog=0.2)
     try:
-        d = MeComDriver(port=emu["where"], timeout=0.1)
+        d = rig.driver(timeout=0.1)
         d.open()
         d.enable_output()
         d.set_current(0.5)
-        assert emu["plant"].output_on
+        assert rig.plant.output_on
         d._release()  # vanish without disabling: no close sequence
-        assert wait_for(lambda: not emu["plant"].output_on, 1.0)
-        assert emu["plant"].watchdog_trips == 1
+        rig.settle(0.15)
+        assert rig.plant.output_on  # not before the watchdog's time
+        rig.settle(0.1)
+        assert not rig.output_live() and rig.plant.watchdog_trips == 1
     finally:
-        emu["stop"]()
+        rig.close()
 
 
 # -- the same matrix against ``tecctl control`` --------------------------------------------------
@@ -155,32 +163,27 @@ setpoints = [[0.0, 25.7], [0.3, 26.0]]
 """
 
 
-def run_control(board: str, faults: list[str], tmp: Path) -> tuple[Any, dict[str, Any]]:
-    """``tecctl control -c pid`` in-process against an emulator running in a thread; records
+def run_control(board: str, faults: list[str], tmp: Path, monkeypatch: pytest.MonkeyPatch
+                ) -> tuple[Any, dict[str, Any]]:
+    """``tecctl control -c pid`` in-process against an emulator on a virtual clock; records
     every current command the board's output stage received."""
-    chan = next(_chan)
-    emu = make_emulator(board, tcp=0, faults=faults, fault_delay=0.5 if board == "can" else 0.15,
-                        watchdog=0.3, channel=chan if board == "can" else None)
-    plant = emu["plant"]
-    received: list[float] = []
-    orig = plant.set_command
+    with emulated(board, faults, monkeypatch) as rig:
+        plant = rig.plant
+        received: list[float] = []
+        orig = plant.set_command
 
-    def record(amps: float) -> None:
-        received.append(float(amps))
-        orig(amps)
+        def record(amps: float) -> None:
+            received.append(float(amps))
+            orig(amps)
 
-    plant.set_command = record
-    (tmp / "scenario.toml").write_text(SCENARIO)
-    try:
-        link = (["--interface", "virtual", "--channel", chan, "--timeout", "0.1"] if board == "can"
-                else ["--port", emu["where"], "--timeout", "0.1"])
+        monkeypatch.setattr(plant, "set_command", record)
+        (tmp / "scenario.toml").write_text(SCENARIO)
         result = CliRunner().invoke(app, [
-            "control", "-c", "pid", "--driver", board, *link, "-s", str(tmp / "scenario.toml"),
-            "--preroll", "0", "--log", str(tmp / "log"), "--force", "--json"])
-        off = wait_for(lambda: not plant.output_on, 1.5)
-    finally:
-        emu["stop"]()
-    return result, {"off": off, "plant": plant, "board": emu["board"], "received": received}
+            "control", "-c", "pid", "--driver", board, *rig.cli_options, "--timeout", "0.1",
+            "-s", str(tmp / "scenario.toml"), "--preroll", "0", "--log", str(tmp / "log"),
+            "--force", "--json"])
+        off = output_ends_off(rig)
+    return result, {"off": off, "plant": plant, "board": rig.board, "received": received}
 
 
 def assert_log_holds_every_command(logged: list[float], received: list[float], q: float,
@@ -222,11 +225,11 @@ def assert_log_holds_every_command(logged: list[float], received: list[float], q
 
 
 @pytest.mark.parametrize(("board", "fault", "code", "text"), CONTROL_MATRIX)
-def test_fault_matrix_control(tmp_path: Path, board: str, fault: str, code: int, text: str
-                              ) -> None:
+def test_fault_matrix_control(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, board: str,
+                              fault: str, code: int, text: str) -> None:
     at = CONTROL_AT[board]
     spec = fault.replace("+", at + "+") if fault.endswith("+") else fault + at
-    result, st = run_control(board, [spec], tmp_path)
+    result, st = run_control(board, [spec], tmp_path, monkeypatch)
     out = result.output
     assert result.exit_code == code, out
     assert "Traceback" not in out
