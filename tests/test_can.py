@@ -1,37 +1,29 @@
 """CAN profile: the DBC states ids, resolutions and ranges; the emulator's hand-written bit
 layout agrees with cantools' reading of the DBC; a scripted (command, reply) session on a
-python-can virtual bus; staleness, the rolling counter and the watchdog."""
+python-can virtual bus; staleness, the rolling counter and the watchdog. Everything runs on a
+virtual clock through the ``tecctl-clocked`` interface (:mod:`virtual_boards`): no threads, no
+waits."""
 
 from __future__ import annotations
 
 import itertools
-import threading
-from collections.abc import Iterator
+import math
 from typing import Any
 
 import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from virtual_boards import CAN_LINKS, CLOCKED_INTERFACE, CanLink, rig
 
 from tecctl.clock import VirtualClock
 from tecctl.errors import DeviceError, DriverInitError, DriverTimeout, LimitTrip
 from tecctl_drivers.base import Limits
 from tecctl_drivers.can_driver import CanDriver, dbc_path, load_database
-from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
+from tecctl_drivers.emulators.board import PlantBoard
 from tecctl_drivers.emulators.can_emu import CanBoard, decode_command, encode_status
 
 _names = (f"tecctl-test-can-{k}" for k in itertools.count())
-
-
-def wait_for(pred: Any, timeout: float = 1.0) -> None:
-    """Bounded wait for another thread (the bus is asynchronous)."""
-    ev = threading.Event()
-    for _ in range(int(timeout / 0.005)):
-        if pred():
-            return
-        ev.wait(0.005)
-    assert pred()
 
 
 @pytest.fixture
@@ -89,21 +81,23 @@ def test_command_layout_agrees_with_the_dbc(sp: float, lim: float, en: bool, ctr
 
 # -- scripted session -----------------------------------------------------------------------
 class ScriptedPeer:
-    """Plays the board: each expected command (signals, checked) is answered by status frames."""
+    """Plays the board: each expected command (signals, checked) is answered by one status
+    frame. It sends nothing unasked, and runs whenever the host's clocked bus does."""
+
+    next_status_due = math.inf
 
     def __init__(self, channel: str, pairs: list[tuple[dict[str, float], dict[str, float]]],
-                 db: Any) -> None:
+                 db: Any, clock: VirtualClock) -> None:
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.pairs, self.used, self.errors = pairs, 0, []  # type: ignore[var-annotated]
         self.cmd, self.status = (db.get_message_by_name(n) for n in ("TEC_Command", "TEC_Status"))
         self.counter = 0
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self.run, daemon=True)
+        CAN_LINKS[channel] = CanLink(self, clock, VirtualClock())  # type: ignore[arg-type]
 
-    def run(self) -> None:
-        while not self._stop.is_set() and self.used < len(self.pairs):
-            msg = self.bus.recv(timeout=0.05)
-            if msg is None:
+    def poll(self) -> None:
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            if self.used >= len(self.pairs):
+                self.errors.append(f"unexpected extra command {self.cmd.decode(msg.data)}")
                 continue
             want, reply = self.pairs[self.used]
             got = self.cmd.decode(msg.data)
@@ -111,7 +105,7 @@ class ScriptedPeer:
                                                   for k, v in want.items()):
                 self.errors.append(f"command {self.used}: {got} (id {msg.arbitration_id:#x}), "
                                    f"expected {want}")
-                return
+                continue
             self.counter = (self.counter + 1) & 0xF
             base = {"ColdSideTemp": 25.0, "SinkTemp": 25.0, "ActualCurrent": 0.0,
                     "ActualVoltage": 0.0, "OutputOn": 0, "WatchdogTrip": 0, "SensorFault": 0,
@@ -120,13 +114,7 @@ class ScriptedPeer:
             self.bus.send(can.Message(arbitration_id=0x181, data=data, is_extended_id=False))
             self.used += 1
 
-    def __enter__(self) -> ScriptedPeer:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self.thread.join(2)
+    def close(self) -> None:
         self.bus.shutdown()
 
     def assert_done(self) -> None:
@@ -144,68 +132,65 @@ def test_scripted_session(channel: str, db: Any) -> None:
         ({"CurrentSetpoint": 0.0, "Counter": 5}, {}),                              # close
         ({"OutputEnable": 0, "Counter": 6}, {}),
     ]
-    with ScriptedPeer(channel, pairs, db) as peer:
-        d = CanDriver(interface="virtual", channel=channel, timeout=0.5,
+    clock = VirtualClock()
+    peer = ScriptedPeer(channel, pairs, db, clock)
+    try:
+        d = CanDriver(interface=CLOCKED_INTERFACE, channel=channel, timeout=0.5, clock=clock,
                       limits=Limits(current_a=1.2))
         with d:
             d.enable_output()
-            wait_for(lambda: peer.used >= 3)
+            assert peer.used == 3
             assert d.read().tc == pytest.approx(24.5)
             d.set_current(0.75)
-            wait_for(lambda: peer.used >= 4)
             s = d.read()
             assert (s.tc, s.current) == (pytest.approx(24.75), pytest.approx(0.75))
-        peer.thread.join(1)
-    peer.assert_done()
+        peer.assert_done()
+        assert clock.now() == 0.0  # every status came at once: nothing waited
+    finally:
+        peer.close()
 
 
-def test_no_board_is_an_init_error(channel: str) -> None:
-    with pytest.raises(DriverInitError, match="no status frame"):
-        CanDriver(interface="virtual", channel=channel, timeout=0.05).open()
+def test_no_board_is_an_init_error(channel: str, db: Any) -> None:
+    clock = VirtualClock()
+    nobody = ScriptedPeer(channel, [], db, clock)  # hears the commands, never answers
+    try:
+        d = CanDriver(interface=CLOCKED_INTERFACE, channel=channel, timeout=0.05, clock=clock)
+        with pytest.raises(DriverInitError, match="no status frame"):
+            d.open()
+        assert clock.now() == pytest.approx(0.05)
+    finally:
+        nobody.close()
 
 
 # -- against the emulator -------------------------------------------------------------------
-@pytest.fixture
-def emulated(channel: str) -> Iterator[tuple[CanBoard, str]]:
-    bus = can.Bus(interface="virtual", channel=channel)
-    board = CanBoard(bus, PlantBoard(module="SN0003", watchdog_s=0.3))
-    yield board, channel
-    board.stop()
-    bus.shutdown()
-
-
-def test_driver_against_emulator(emulated: tuple[CanBoard, str]) -> None:
-    board, channel = emulated
-    board.start()
-    d = CanDriver(interface="virtual", channel=channel, timeout=0.2)
-    with d:
-        d.enable_output()
-        d.set_current(0.5)
-        board._stop.wait(0.05)
-        s = d.read()
-        assert s.current == pytest.approx(0.5, abs=0.002)
-        assert s.extra["output_on"] == 1.0
-        assert board.board.output_on
-    wait_for(lambda: not board.board.output_on)
+def test_driver_against_emulator() -> None:
+    with rig("can", module="SN0003", watchdog=0.3) as r:
+        d = r.driver(timeout=0.2)
+        with d:
+            d.enable_output()
+            d.set_current(0.5)
+            r.settle(0.05)
+            s = d.read()
+            assert s.current == pytest.approx(0.5, abs=0.002)
+            assert s.extra["output_on"] == 1.0
+            assert r.plant.output_on
+        assert not r.output_live() and r.plant.watchdog_trips == 0  # the host turned it off
 
 
 @pytest.mark.parametrize(("fault", "error"), [("stuck@3", DriverTimeout),
                                                ("disconnect@3", DriverTimeout),
                                                ("error2@3", DeviceError), ("nan@3", LimitTrip)])
-def test_faults_raise_typed_errors(channel: str, fault: str, error: type[Exception]) -> None:
-    bus = can.Bus(interface="virtual", channel=channel)
-    board = CanBoard(bus, PlantBoard(), faults=FaultPlan.parse([fault])).start()
-    try:
-        d = CanDriver(interface="virtual", channel=channel, timeout=0.1)
+def test_faults_raise_typed_errors(fault: str, error: type[Exception]) -> None:
+    with rig("can", faults=[fault]) as r:
+        d = r.driver(timeout=0.1)
         with pytest.raises(error), d:
             d.enable_output()
             for _ in range(50):
                 d.read()
-                board._stop.wait(0.01)
+                r.clock.advance(0.01)
         assert not d.is_open
-    finally:
-        board.stop()
-        bus.shutdown()
+        assert r.board.faults.fired and r.board.faults.requests >= 3
+        assert r.clock.now() < 0.1 + 0.2  # it failed at the fault, not at the end of the loop
 
 
 def test_watchdog_on_an_injected_clock(channel: str) -> None:
