@@ -123,7 +123,11 @@ class SimBench(Bench):
         self._d().current_disturbance = -0.2  # with the 0.5 A the tests command
 
     def fail_sensor(self) -> None:
-        self._d().noise_k = math.nan
+        d = self._d()
+        d.noise_k = math.nan
+        module = getattr(d, "sim", None)  # where the plant is a SimulatedModule, its noise is
+        if module is not None:
+            module.noise_k = math.nan
 
     def unplug(self) -> None:
         pytest.skip("the simulator has no link to lose")
