@@ -55,9 +55,15 @@ class SerialLink:
     _link_lost: str | None
 
     def _open_link(self, baud: int, timeout: float, what: str) -> None:
+        """Open the port with an empty input (whatever the board sent before is stale)."""
         self._ser = open_serial(self.port, baud, timeout, what)
         self._rx.clear()
         self._link_lost = None
+        try:
+            self._ser.reset_input_buffer()
+        except Exception as exc:
+            self._release()
+            raise self._lost(exc) from None
 
     def _close_device(self) -> None:
         self._release()
@@ -71,7 +77,8 @@ class SerialLink:
             self._ser = None
 
     def _lost(self, exc: BaseException) -> DriverOperationError:
-        self._link_lost = str(exc) or type(exc).__name__
+        # one line whatever the OS or pyserial put in the message
+        self._link_lost = " ".join(str(exc).split()) or type(exc).__name__
         return DriverOperationError(f"link to {self.link_name} on {self.port} lost: "
                                     f"{self._link_lost}")
 
@@ -82,6 +89,13 @@ class SerialLink:
         try:
             self._ser.write(data)
         except Exception as exc:  # pyserial raises SerialException / OSError / timeouts
+            raise self._lost(exc) from None
+
+    def _in_waiting(self) -> int:
+        """Bytes the port holds; an unplugged USB adapter fails here (the ioctl's OSError)."""
+        try:
+            return int(self._ser.in_waiting)
+        except Exception as exc:
             raise self._lost(exc) from None
 
     def _read_chunk(self, size: int) -> None:
