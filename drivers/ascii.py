@@ -35,7 +35,7 @@ from tecctl.errors import (
     DriverOperationError,
     DriverTimeout,
 )
-from tecctl_drivers.base import Driver, Limits, Sample
+from tecctl.driver import Driver, Limits, Sample
 from tecctl_drivers.serial_link import SerialLink
 
 log = logging.getLogger(__name__)

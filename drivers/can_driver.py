@@ -36,7 +36,7 @@ from tecctl.errors import (
     DriverOperationError,
     DriverTimeout,
 )
-from tecctl_drivers.base import Driver, Limits, Sample
+from tecctl.driver import Driver, Limits, Sample
 
 log = logging.getLogger(__name__)
 

@@ -150,8 +150,13 @@ class Driver(ABC):
         try:
             self._set_current(0.0)
         finally:
-            self._set_output(False)
-            self._enabled = False
+            try:
+                self._set_output(False)
+            finally:
+                # over a dead link the off command may not arrive (the board's watchdog is then
+                # what turns it off, and the link error propagates), but the host never again
+                # treats the output as on: nothing is commanded through a closed driver
+                self._enabled = False
 
     def set_current(self, amps: float) -> float:
         """Command the TEC current (A), clamped to the limit; returns what was commanded."""

@@ -361,9 +361,6 @@ def test_lost_link_is_one_line_driver_error_and_the_board_watchdog_ends_it(bench
     assert not bench.output_live()
 
 
-@pytest.mark.xfail(strict=True, reason="Driver.disable_output sets _enabled = False only after "
-                   "_set_output(False) returns; over a dead link that raises, so a closed driver "
-                   "still reports output_enabled (a fix for the base class, tecctl/driver.py)")
 @pytest.mark.parametrize("kind", ["mecom", "ascii", "can"])
 def test_closed_driver_over_a_dead_link_does_not_report_its_output_enabled(kind: str) -> None:
     bench = RigBench(kind)
