@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from tecctl.clock import Clock
+from tecctl.driver import Driver, Limits, Sample
 from tecctl.errors import (
     ConfigError,
     DeviceError,
@@ -35,7 +36,6 @@ from tecctl.errors import (
     DriverOperationError,
     DriverTimeout,
 )
-from tecctl.driver import Driver, Limits, Sample
 from tecctl_drivers.serial_link import SerialLink
 
 log = logging.getLogger(__name__)

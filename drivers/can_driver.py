@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from tecctl.clock import Clock
+from tecctl.driver import Driver, Limits, Sample
 from tecctl.errors import (
     DeviceError,
     DriverInitError,
@@ -36,7 +37,6 @@ from tecctl.errors import (
     DriverOperationError,
     DriverTimeout,
 )
-from tecctl.driver import Driver, Limits, Sample
 
 log = logging.getLogger(__name__)
 

@@ -34,6 +34,7 @@ import struct
 from typing import Any, ClassVar, Literal
 
 from tecctl.clock import Clock
+from tecctl.driver import Driver, Limits, Sample
 from tecctl.errors import (
     DeviceError,
     DriverInitError,
@@ -41,7 +42,6 @@ from tecctl.errors import (
     DriverOperationError,
     DriverTimeout,
 )
-from tecctl.driver import Driver, Limits, Sample
 from tecctl_drivers.serial_link import SerialLink
 
 log = logging.getLogger(__name__)
