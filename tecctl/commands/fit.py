@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    Progress,
+    TaskID,
+    TaskProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+)
 from rich.table import Table
 
 from tecctl.commands.common import (
@@ -20,9 +29,12 @@ from tecctl.commands.common import (
     out_console,
     print_json,
 )
-from tecctl.errors import ConfigError
+from tecctl.fitting import MODEL_CHOICES, FitOptions
 
-MODEL_CHOICES = ("arxk", "arx", "ridge", "pinn", "physfeat", "nn", "both")
+if TYPE_CHECKING:
+    from tecctl.fitting import FitProgress, FitSummary
+
+__all__ = ["MODEL_CHOICES", "fit", "verdict_line"]
 
 
 def fit(
@@ -73,13 +85,8 @@ def fit(
     its free-run validation) and stored as the "greybox" entry of each model's meta.json.
     """
     with error_edge():
-        if model not in MODEL_CHOICES:
-            raise ConfigError(f"--model {model!r}: choose one of {', '.join(MODEL_CHOICES)}")
-        if max_epochs < 1:
-            raise ConfigError("--max-epochs must be at least 1")
-        if threads < 1:
-            raise ConfigError("--threads must be at least 1")
         if len(logs) > 1 or workers is not None or cluster is not None:  # tecctl.batch
+            FitOptions(model=model, max_epochs=max_epochs, threads=threads).check()
             from tecctl.commands.fitbatch import fit_batch
 
             fit_batch(logs, out, budget=budget, model=model, seed=seed, max_epochs=max_epochs,
@@ -87,117 +94,77 @@ def fit(
                       greybox=not no_greybox, force=force, json_out=json_out, workers=workers,
                       cluster=cluster, accept=accept, db=db, station=station, lot=lot)
             return
+        from tecctl.acceptance import spec_option
+        from tecctl.fitting import fit_module, load_fit_inputs, refuse_nonempty_out
+        from tecctl.record_policy import SingleFitRecord
+
         log = logs[0]
-        from tecctl.log import load_log
-        from tecctl.surrogate.artifact import prepare_out
-        from tecctl.surrogate.features import build_dataset, parse_budget, train_val_split
-
-        sweep = load_log(log)
-        ds = build_dataset(sweep, u_mode=u_decimation)
-        pool_n = len(train_val_split(ds.n)[0])
-        n_budget = parse_budget(budget, pool_n)  # fail fast, before touching --out
-        from tecctl.commands.fitbatch import SingleFitRecord, verdict_line
-
-        record = SingleFitRecord(log, accept, db, station, lot, force)  # refit / changed sweep
-        if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
-            raise ConfigError(f"output {out} exists and is not empty (use --force to overwrite)")
-
-        from tecctl.surrogate.artifact import save_model
-        from tecctl.surrogate.efficient import EFFICIENT_VARIANTS, fit_and_save
-        from tecctl.surrogate.infer import NumpySurrogate
-        from tecctl.surrogate.train import TrainConfig, fit_surrogate
-
-        variants = ["pinn", "nn"] if model == "both" else [model]
-        prepare_out(out, force)
-        cfg = TrainConfig(max_epochs=max_epochs)
-        greybox, gb_summary = (None, None) if no_greybox else _identify(sweep, n_budget / pool_n,
-                                                                        seed)
-        results: dict[str, Any] = {}
-        for v in variants:
-            dest = out / v if model == "both" else out
-            if v in EFFICIENT_VARIANTS:  # closed-form fit, no epochs (tecctl.surrogate.efficient)
-                results[v] = fit_and_save(ds, v, budget, seed, not no_lags, dest, greybox, plots)
-                continue
-            with Progress(TextColumn(f"[bold]fit {v}[/]"), BarColumn(),
-                          TextColumn("epoch {task.completed}/{task.total}"),
-                          TextColumn("{task.description}"), TimeElapsedColumn(),
-                          console=err_console, transient=json_out,
-                          disable=not err_console.is_terminal and json_out) as bar:
-                task = bar.add_task("", total=max_epochs)
-
-                def show(epoch: int, total: int, mon: float, best: float) -> None:
-                    bar.update(task, completed=epoch,  # noqa: B023 (called inside this loop)
-                               description=f"monitor loss {mon:.3e} (best {best:.3e})")
-
-                res = fit_surrogate(ds, v, budget, seed=seed, lags=not no_lags, config=cfg,
-                                    progress=show, threads=threads)
-                bar.update(task, completed=max_epochs)
-            save_model(res, dest, force=True, greybox=greybox)
-            written: list[str] = []
-            if plots is not None:
-                from tecctl.surrogate.plots import fit_plots
-
-                written = [str(p) for p in fit_plots(res, ds, NumpySurrogate.load(dest), plots)]
-            results[v] = {"path": str(dest), "variant": v, "features": res.features,
-                          "parameters": res.history["parameters"], "budget": res.budget,
-                          "epochs": res.history["epochs"], "best_epoch": res.history["best_epoch"],
-                          "metrics": res.metrics, "plots": written}
-        summary = {"log": str(log), "out": str(out), "module": ds.source.get("module"),
-                   "seed": seed, "lags": not no_lags, "models": results, "greybox": gb_summary}
-        summary.update(record.finish(summary, out, sweep.meta, plots, budget))
+        options = FitOptions(budget=budget, model=model, seed=seed, max_epochs=max_epochs,
+                             lags=not no_lags, u_decimation=u_decimation, greybox=not no_greybox,
+                             plots=str(plots) if plots is not None else None, threads=threads)
+        inputs = load_fit_inputs(log, options)  # a bad sweep or budget fails before --out
+        spec = spec_option(accept)
+        options = replace(options, accept=spec.to_dict() if spec is not None else None)
+        record = SingleFitRecord(log, db, station, lot, force)  # refit / changed sweep
+        try:
+            refuse_nonempty_out(out, force)
+            with _stage_bar(json_out) as progress:
+                summary = fit_module(inputs, out, options, progress,
+                                     log_sha256=record.log_sha256)
+            for line in summary.warnings:
+                err_console.print(f"warning: {line}", highlight=False, soft_wrap=True,
+                                  markup=False)
+            rec = record.finish(summary, budget)
+        finally:
+            record.close()
         if json_out:
-            print_json(summary)
+            print_json({**summary.to_dict(), "record": rec})
             return
-        _table(results, ds.y_true is not None)
-        out_console.print(verdict_line(summary))
-        if gb_summary is not None and gb_summary.get("ok"):
+        _table(summary)
+        out_console.print(verdict_line(summary.acceptance, rec))
+        gb = summary.greybox
+        if gb is not None and summary.greybox_ok:
             out_console.print(
                 f"grey-box three-node model: free-run validation RMSE "
-                f"{gb_summary['validation_rmse_mk']:.2f} mK on {gb_summary['holdout_runs']} "
-                f"held-out runs, {100 * gb_summary['fraction_used']:.1f} % of the sweep in "
-                f"{gb_summary['segments']} segments, {gb_summary['fit_time_s']:.1f} s")
+                f"{gb['validation_rmse_mk']:.2f} mK on {gb['holdout_runs']} "
+                f"held-out runs, {100 * gb['fraction_used']:.1f} % of the sweep in "
+                f"{gb['segments']} segments, {gb['fit_time_s']:.1f} s")
 
 
-def _identify(sweep: Any, fraction: float, seed: int) -> tuple[dict[str, Any] | None,
-                                                                 dict[str, Any]]:
-    """Identify the grey-box model on ``fraction`` of the sweep: (the artifact's entry, the
-    report). Failure or parameters at their bounds is a one-line warning, never an error."""
-    import math
-    import time
+@contextmanager
+def _stage_bar(json_out: bool) -> Iterator[FitProgress]:
+    """A rich progress bar on stderr, one row per stage of the fit (transient under --json)."""
+    with Progress(TextColumn("[bold]{task.description}[/]"), BarColumn(), TaskProgressColumn(),
+                  TimeElapsedColumn(), console=err_console, transient=json_out,
+                  disable=not err_console.is_terminal and json_out) as bar:
+        rows: dict[str, TaskID] = {}
 
-    from tecctl.estimate.greybox import identify
+        def show(stage: str, fraction: float) -> None:
+            if stage == "done":  # every row is complete by then
+                return
+            if stage not in rows:
+                rows[stage] = bar.add_task(stage, total=1.0)
+            bar.update(rows[stage], completed=fraction)
 
-    t0 = time.perf_counter()
-    try:
-        res = identify(sweep, budget=None if fraction >= 1.0 else fraction, seed=seed)
-    except (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError) as exc:
-        err_console.print(f"warning: grey-box identification failed ({exc}); stored none")
-        return None, {"ok": False, "error": str(exc)}
-    took = time.perf_counter() - t0
-    fit, ident = res.fit, res.identifiability
-    if fit.get("at_bounds"):
-        err_console.print(f"warning: grey-box parameters at their bounds: "
-                          f"{', '.join(fit['at_bounds'])} (the sweep may not excite them)")
-    elif not math.isfinite(res.validation_rmse_mk):
-        err_console.print("warning: grey-box model not validated (no held-out run in this sweep)")
-    summary = {
-        "ok": True, "validation_rmse_mk": res.validation_rmse_mk,
-        "validation_rmse_truth_mk": fit.get("validation_rmse_truth_mk"),
-        "train_rmse_mk": fit.get("train_rmse_mk"), "fraction_used": res.fraction_used,
-        "segments": len(fit.get("segments", [])), "holdout_runs": len(fit.get("holdout_runs", [])),
-        "fixed": sorted(ident.get("fixed", {})),
-        "regularised": ident.get("regularised", {}).get("weakly_identified", []),
-        "prior_sigma_log": ident.get("regularised", {}).get("sigma_log"),
-        "unidentifiable_directions": ident.get("all_params", {}).get(
-            "unidentifiable_directions", []),
-        "at_bounds": fit.get("at_bounds", []), "param_errors": res.param_errors,
-        "params": res.params.to_dict(), "fit_time_s": took,
-    }
-    return res.to_dict(), summary
+        yield show
 
 
-def _table(results: dict[str, Any], truth: bool) -> None:
+def verdict_line(acceptance: dict[str, Any] | None, record: dict[str, Any] | None) -> str:
+    """One line: the acceptance verdict and where the fit was recorded."""
+    where = f" (recorded as run {record['run']} in {record['db']})" if record else ""
+    if acceptance is None:
+        return f"no acceptance spec evaluated{where}"
+    if acceptance["verdict"] == "pass":
+        return f"[green]accepted[/] by spec {acceptance['spec']['name']}{where}"
+    return (f"[yellow]REJECTED[/] by spec {acceptance['spec']['name']}: failed "
+            f"{', '.join(acceptance['failed'])}{where}")
+
+
+def _table(summary: FitSummary) -> None:
     from rich import box
+
+    results = summary.models
+    truth = all("r2_true" in r.metrics for r in results.values())  # a simulator's sweep
 
     t = Table(title="validation set (RMSE, MAE, |corr| in K/s; R² true: noise-free target)",
               box=box.SIMPLE_HEAD, padding=(0, 1))
@@ -207,8 +174,8 @@ def _table(results: dict[str, Any], truth: bool) -> None:
     for c in cols:
         t.add_column(c, justify="left" if c == "model" else "right", no_wrap=True)
     for v, r in results.items():
-        m = r["metrics"]
-        row = [v, str(r["budget"]["n"]), f"{m['mse']:.4f}", f"{m['rmse_ks']:.4f}",
+        m = r.metrics
+        row = [v, str(r.budget["n"]), f"{m['mse']:.4f}", f"{m['rmse_ks']:.4f}",
                f"{m['mae_ks']:.4f}", f"{m['r2']:.4f}", f"{m['mean_abs_correction_ks']:.2f}",
                f"{m['physics_r2']:.4f}"]
         if truth:
@@ -216,5 +183,5 @@ def _table(results: dict[str, Any], truth: bool) -> None:
         t.add_row(*row)
     out_console.print(t)
     for v, r in results.items():
-        out_console.print(f"wrote {v} model to {r['path']} ({r['epochs']} epochs, best "
-                          f"{r['best_epoch']}, {r['metrics']['fit_time_s']:.1f} s)")
+        out_console.print(f"wrote {v} model to {r.path} ({r.epochs} epochs, best "
+                          f"{r.best_epoch}, {r.metrics['fit_time_s']:.1f} s)")

@@ -67,6 +67,9 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
         def done(r: Any) -> None:
             failed[0] += not r.ok
             bar.console.print(_line(r), highlight=False, soft_wrap=True)
+            for w in r.warnings:  # the worker only returned them: shown here, once per module
+                bar.console.print(f"warning: {r.serial}: {w}", highlight=False, soft_wrap=True,
+                                  markup=False)
             bar.update(task, advance=1, description=f"{failed[0]} failed" if failed[0] else "")
 
         results = run_batch(logs, out, opts, workers=workers or 1, cluster=cluster, db_path=db,
@@ -98,56 +101,3 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
         err_console.print(f"[bold red]error:[/] {len(bad)} of {len(results)} modules failed: "
                           f"{', '.join(r.serial for r in bad)}", highlight=False)
         raise typer.Exit(BATCH_FAILED_EXIT)
-
-
-class SingleFitRecord:
-    """Single-module ``tecctl fit``'s calibration record: checks before it fits (refit, changed
-    sweep), acceptance and the record after. Recording off (``--db none``) keeps acceptance."""
-
-    def __init__(self, log: Path, accept: str | None, db: str | None, station: str | None,
-                 lot: str | None, force: bool) -> None:
-        from tecctl.acceptance import spec_option
-        from tecctl.batch import precheck_fit, serial_of
-        from tecctl.db import now_iso, open_db, sweep_sha256
-
-        self.log, self.station, self.lot, self.force = log, station, lot, force
-        self.spec = spec_option(accept)
-        self.db = open_db(db)
-        self.serial = serial_of(log)
-        self.started = now_iso()
-        self.log_sha256 = (precheck_fit(self.db, log, self.serial, force) if self.db is not None
-                           else sweep_sha256(log))
-
-    def finish(self, summary: dict[str, Any], out: Path, sweep_meta: dict[str, Any],
-               plots: Path | None, budget: str) -> dict[str, Any]:
-        """Evaluate acceptance, record the fit; the entries added to the fit's summary."""
-        from tecctl.acceptance import evaluate
-        from tecctl.batch import record_fit
-        from tecctl.db import artifact_sha256
-
-        acc = None
-        if self.spec is not None:
-            acc = evaluate(self.spec, summary, out, sweep_meta.get("module"),
-                           sweep_meta.get("preset"),
-                           step_plot=plots / "step.png" if plots is not None else None)
-        rec: dict[str, Any] | None = None
-        if self.db is not None:
-            with self.db:
-                run = record_fit(self.db, serial=self.serial, log=self.log, out=out,
-                                 budget=budget, summary=summary, acceptance=acc,
-                                 log_sha256=self.log_sha256, model_sha256=artifact_sha256(out),
-                                 station=self.station, lot=self.lot, force=self.force,
-                                 started_at=self.started)
-                rec = {"db": str(self.db.path), "run": run, "serial": self.serial}
-        return {"acceptance": acc, "record": rec}
-
-
-def verdict_line(summary: dict[str, Any]) -> str:
-    acc, rec = summary.get("acceptance"), summary.get("record")
-    where = f" (recorded as run {rec['run']} in {rec['db']})" if rec else ""
-    if acc is None:
-        return f"no acceptance spec evaluated{where}"
-    if acc["verdict"] == "pass":
-        return f"[green]accepted[/] by spec {acc['spec']['name']}{where}"
-    return (f"[yellow]REJECTED[/] by spec {acc['spec']['name']}: failed "
-            f"{', '.join(acc['failed'])}{where}")

@@ -1,0 +1,140 @@
+"""When a fit may be recorded, and what its record holds — the policy over :mod:`tecctl.db`
+shared by single-module ``tecctl fit`` (:class:`SingleFitRecord`) and the batch engine
+(:func:`tecctl.batch.run_batch`, which calls :func:`precheck_fit` and :func:`record_fit`).
+
+* Before a fit: a module with a standing fit is not refitted without ``--force``, and a sweep
+  whose content changed since it was recorded is not fitted without it (:func:`precheck_fit`).
+* After it: one ``fit`` run per module — metrics per surrogate and the grey-box model, the
+  acceptance verdict, and (with ``--force``) the earlier record marked superseded
+  (:func:`record_fit`). A failed fit is recorded too, with its error.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from tecctl.errors import ConfigError
+
+if TYPE_CHECKING:
+    from tecctl.db import CalibrationDB
+    from tecctl.fitting import FitSummary
+
+
+def serial_of(log: str | Path) -> str:
+    """The module serial a sweep log carries (meta.json ``module``), else its directory's name."""
+    p = Path(log)
+    try:
+        meta = json.loads((p / "meta.json").read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: not a tecctl log (no meta.json)") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p / 'meta.json'}: unreadable ({exc})") from None
+    serial = meta.get("module") if isinstance(meta, dict) else None
+    return str(serial) if serial else p.resolve().name
+
+
+def precheck_fit(db: CalibrationDB, log: str | Path, serial: str | None, force: bool) -> str:
+    """Refuse what would overwrite or misattribute a record (unless ``force``); the sweep's hash.
+
+    * the module already has a standing fit: refused (``--force`` refits; the old record stays,
+      marked superseded);
+    * the sweep's content differs from the hash recorded when it was swept (or last fitted):
+      refused (``--force`` fits it anyway, recording the new hash).
+    """
+    from tecctl.db import sweep_sha256
+
+    h = sweep_sha256(log)
+    if force:
+        return h
+    if serial is not None:
+        cur = db.current_fit(serial)
+        if cur is not None:
+            raise ConfigError(
+                f"module {serial} was already fitted (run {cur['id']} on {cur['finished_at']} at "
+                f"{cur['station']}, verdict {cur['verdict'] or 'none'}, model "
+                f"{cur['model_path']}); refusing to refit it: use --force (the earlier record is "
+                "kept, marked superseded)")
+    last = db.last_sweep_hash(log)
+    if last is not None and last["log_sha256"] != h:
+        raise ConfigError(
+            f"sweep {log} changed since it was recorded (run {last['id']} {last['kind']} on "
+            f"{last['finished_at']}: sha256 {last['log_sha256'][:12]}…, now {h[:12]}…); re-sweep "
+            "the module, or --force to fit the changed log")
+    return h
+
+
+def record_fit(db: CalibrationDB, *, serial: str | None, log: str | Path, out: str | Path,
+               budget: str, summary: dict[str, Any] | None, acceptance: dict[str, Any] | None,
+               log_sha256: str | None, model_sha256: str | None, station: str | None,
+               lot: str | None, force: bool, started_at: str | None = None,
+               error: str | None = None, extra: dict[str, Any] | None = None) -> int:
+    """One fit's record (ok with metrics and verdict, or failed with its error); the run id.
+
+    ``summary`` is a :meth:`FitSummary.to_dict` (None for a failed fit)."""
+    metrics: dict[str, Any] = {}
+    details: dict[str, Any] = dict(extra or {})
+    if summary is not None:
+        metrics = {v: r["metrics"] for v, r in summary.get("models", {}).items()}
+        if summary.get("greybox") is not None:
+            gb = summary["greybox"]
+            metrics["greybox"] = {k: gb.get(k) for k in ("ok", "validation_rmse_mk",
+                                                          "train_rmse_mk", "fraction_used",
+                                                          "at_bounds", "fit_time_s", "error")}
+        if acceptance is not None and acceptance.get("closed_loop"):
+            metrics["closed_loop"] = acceptance["closed_loop"]
+        details.update(seed=summary.get("seed"), lags=summary.get("lags"), models={
+            v: {k: r.get(k) for k in ("path", "epochs", "best_epoch", "weights_sha256",
+                                      "tensors_sha256", "plots", "budget")}
+            for v, r in summary.get("models", {}).items()})
+        if acceptance is not None and acceptance.get("step_plot"):
+            details["step_plot"] = acceptance["step_plot"]
+    return int(db.record(
+        "fit", serial=serial, station=station, lot=lot, status="ok" if error is None else "failed",
+        error=error, log_path=log, log_sha256=log_sha256,
+        model_path=out if error is None else None, model_sha256=model_sha256, budget=budget,
+        metrics=metrics, verdict=acceptance["verdict"] if acceptance else None,
+        acceptance=acceptance, details=details, started_at=started_at,
+        supersede=force and error is None))
+
+
+class SingleFitRecord:
+    """Single-module ``tecctl fit``'s calibration record: the checks before it fits (refit,
+    changed sweep) at construction, the record after (:meth:`finish`). With recording off
+    (``--db none``) it only hashes the sweep."""
+
+    def __init__(self, log: Path, db: str | Path | None, station: str | None, lot: str | None,
+                 force: bool) -> None:
+        from tecctl.db import now_iso, open_db, sweep_sha256
+
+        self.log, self.station, self.lot, self.force = log, station, lot, force
+        self.db = open_db(db)
+        try:
+            self.serial = serial_of(log)
+            self.started = now_iso()
+            self.log_sha256 = (precheck_fit(self.db, log, self.serial, force)
+                               if self.db is not None else sweep_sha256(log))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self.db is not None:
+            self.db.close()
+            self.db = None
+
+    def finish(self, summary: FitSummary, budget: str) -> dict[str, Any] | None:
+        """Record the fit (and close the database); the summary's ``record`` entry (None when
+        recording is off)."""
+        if self.db is None:
+            return None
+        try:
+            run = record_fit(self.db, serial=self.serial, log=self.log, out=summary.out,
+                             budget=budget, summary=summary.to_dict(),
+                             acceptance=summary.acceptance, log_sha256=self.log_sha256,
+                             model_sha256=summary.model_sha256, station=self.station,
+                             lot=self.lot, force=self.force, started_at=self.started)
+            return {"db": str(self.db.path), "run": run, "serial": self.serial}
+        finally:
+            self.close()
