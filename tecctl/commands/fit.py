@@ -146,7 +146,11 @@ def _stage_bar(json_out: bool) -> Iterator[FitProgress]:
                 rows[stage] = bar.add_task(stage, total=1.0)
             bar.update(rows[stage], completed=fraction)
 
-        yield show
+        try:
+            yield show
+        except BaseException:
+            bar.live.transient = True  # a failed fit leaves its one error line, not the bar
+            raise
 
 
 def verdict_line(acceptance: dict[str, Any] | None, record: dict[str, Any] | None) -> str:
