@@ -14,7 +14,6 @@ surrogate, ``accept`` (when a spec is given), ``done``.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -273,13 +272,15 @@ def identify_greybox(sweep: Any, fraction: float, seed: int, warnings: list[str]
         return None, {"ok": False, "error": str(exc)}
     took = time.perf_counter() - t0
     fit, ident = res.fit, res.identifiability
+    if not res.validated:
+        warnings.append(f"grey-box model NOT validated: {res.validation.get('reason', 'no verdict')}"
+                        " (stored, marked not validated; model-based controllers refuse it)")
     if fit.get("at_bounds"):
         warnings.append(f"grey-box parameters at their bounds: {', '.join(fit['at_bounds'])} "
                         "(the sweep may not excite them)")
-    elif not math.isfinite(res.validation_rmse_mk):
-        warnings.append("grey-box model not validated (no held-out run in this sweep)")
     report = {
-        "ok": True, "validation_rmse_mk": res.validation_rmse_mk,
+        "ok": res.validated, "validation": res.validation,
+        "validation_rmse_mk": res.validation_rmse_mk,
         "validation_rmse_truth_mk": fit.get("validation_rmse_truth_mk"),
         "train_rmse_mk": fit.get("train_rmse_mk"), "fraction_used": res.fraction_used,
         "segments": len(fit.get("segments", [])), "holdout_runs": len(fit.get("holdout_runs", [])),

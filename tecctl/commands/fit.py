@@ -123,9 +123,10 @@ def fit(
         _table(summary)
         out_console.print(verdict_line(summary.acceptance, rec))
         gb = summary.greybox
-        if gb is not None and summary.greybox_ok:
+        if gb is not None and "validation_rmse_mk" in gb:
+            state = "validated" if summary.greybox_ok else "[yellow]NOT validated[/]"
             out_console.print(
-                f"grey-box three-node model: free-run validation RMSE "
+                f"grey-box three-node model ({state}): free-run validation RMSE "
                 f"{gb['validation_rmse_mk']:.2f} mK on {gb['holdout_runs']} "
                 f"held-out runs, {100 * gb['fraction_used']:.1f} % of the sweep in "
                 f"{gb['segments']} segments, {gb['fit_time_s']:.1f} s")

@@ -25,8 +25,9 @@ def _line(r: Any) -> str:
     for v, m in (r.summary or {}).get("models", {}).items():
         figs.append(f"{v} R² {m['metrics']['r2']:.4f}")
     gb = (r.summary or {}).get("greybox") or {}
-    if gb.get("ok") and math.isfinite(gb.get("validation_rmse_mk", math.nan)):
-        figs.append(f"grey-box {gb['validation_rmse_mk']:.2f} mK")
+    if math.isfinite(gb.get("validation_rmse_mk", math.nan)):
+        figs.append(f"grey-box {gb['validation_rmse_mk']:.2f} mK"
+                    + ("" if gb.get("ok") else " (NOT validated)"))
     cl = (r.acceptance or {}).get("closed_loop") or {}
     if cl:
         figs.append(f"settle {cl.get('settling_s', math.nan):.2f} s")
