@@ -240,3 +240,64 @@ def test_control_and_tune_reject_bad_limits_in_one_line(tmp_path) -> None:
         res = runner.invoke(app, args)
         assert res.exit_code == 2 and "invalid safety limits" in res.output
         assert "Traceback" not in res.output
+
+
+def fake_model_dir(tmp_path, ok: bool | None) -> str:
+    """A `tecctl fit` model directory holding only the grey-box entry (the true SN0001
+    parameters), with a passed, failed or (None) missing validation verdict."""
+    from tecctl.estimate.greybox import GreyBoxResult
+    from tecctl.plant.params import module_params
+
+    verdict = {} if ok is None else {"ok": ok, "reason": "free-run RMSE 1715.0 mK > 3 x noise"
+                                     if not ok else "fine"}
+    gb = GreyBoxResult(module_params("paper", "SN0001"), 1715.0, 0.2, {}, validation=verdict)
+    d = tmp_path / f"model_{ok}"
+    d.mkdir()
+    (d / "meta.json").write_text(json.dumps({"variant": "pinn", "greybox": gb.to_dict()}))
+    return str(d)
+
+
+def short_step_file(tmp_path) -> str:
+    p = tmp_path / "s.toml"
+    p.write_text('name = "s"\nduration = 1.0\nsetpoints = [[0.0, 25.0], [0.2, 25.5]]\n')
+    return str(p)
+
+
+def test_mpc_refuses_an_unvalidated_model_in_one_line(tmp_path) -> None:
+    for ok in (False, None):  # failed, or an old artifact without a verdict
+        res = runner.invoke(app, ["control", "-c", "mpc", "--model", fake_model_dir(tmp_path, ok),
+                                  "-s", short_step_file(tmp_path)])
+        assert res.exit_code == 2, res.output
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and "validation" in lines[0]
+        assert "-c pid" in lines[0] and "refit" in lines[0] and "Traceback" not in res.output
+
+
+def test_auto_runs_mpc_on_a_validated_model_and_falls_back_saying_so(tmp_path) -> None:
+    scen = short_step_file(tmp_path)
+    res = runner.invoke(app, ["control", "--model", fake_model_dir(tmp_path, True), "-s", scen,
+                              "--json"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert data["controller_used"] == "mpc" and data["fallback_reason"] is None
+    assert set(data["controllers"]) == {"mpc"}
+    res = runner.invoke(app, ["control", "--model", fake_model_dir(tmp_path, False), "-s", scen,
+                              "--json", "--log", str(tmp_path / "log")])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.stdout)
+    assert data["controller_used"] == "pid" and "failed validation" in data["fallback_reason"]
+    assert set(data["controllers"]) == {"pid"} and "running pid, not mpc" in res.stderr
+    assert load_log(tmp_path / "log").meta["controller_used"] == "pid"
+
+
+def test_compare_with_an_impossible_row_still_runs_the_others(tmp_path) -> None:
+    res = runner.invoke(app, ["control", "--compare", "pid,mpc,is-pid", "--model",
+                              fake_model_dir(tmp_path, False), "-s", short_step_file(tmp_path),
+                              "--json"])
+    assert res.exit_code == 2, res.output  # the failed row's exit code
+    rows = json.loads(res.stdout)["controllers"]
+    assert rows["mpc"]["status"] == "failed" and "validation" in rows["mpc"]["reason"]
+    for name in ("pid", "is-pid"):
+        assert rows[name]["status"] == "ok" and rows[name]["rmse_mk"] > 0
+    res = runner.invoke(app, ["control", "--compare", "pid,mpc", "-s", short_step_file(tmp_path)])
+    assert res.exit_code == 2 and "failed" in res.stdout and "Traceback" not in res.output

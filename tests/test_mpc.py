@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.optimize import minimize
 
@@ -100,3 +102,72 @@ def test_mpc_plans_around_a_current_added_after_it() -> None:
     offsets = np.array(rec.offsets)
     assert np.allclose(offsets[late], 0.4, atol=1e-6)
     assert np.abs(offsets[out.t < 0.9]).max() < 1e-6
+
+
+def test_soft_qp_is_the_exact_l1_penalty_optimum() -> None:
+    """Against SLSQP on the slack form (min ½uᵀHu + gᵀu + μΣs, Au − b ≤ s, s ≥ 0, box): the
+    same objective, and a feasible constraint is met exactly (the penalty is exact)."""
+    from scipy.optimize import minimize as sp_minimize
+
+    from tecctl.control.mpc import solve_soft_qp
+
+    rng = np.random.default_rng(3)
+    mu = 50.0
+    for feasible in (True, False):
+        n, p = 6, 10
+        m = rng.standard_normal((n, n))
+        h = m @ m.T + 0.1 * np.eye(n)
+        g = 5 * rng.standard_normal(n)
+        a = rng.standard_normal((p, n))
+        b = (0.5 if feasible else -4.0) + 0.1 * rng.standard_normal(p)
+        u, lam, _ = solve_soft_qp(h, g, a, b, mu, -1.5, 1.5, np.zeros(n), max_newton=200)
+
+        def cost(v: np.ndarray, n: int = n, h: np.ndarray = h, g: np.ndarray = g) -> float:
+            return float(0.5 * v[:n] @ h @ v[:n] + g @ v[:n] + mu * np.sum(v[n:]))
+
+        def slack(v: np.ndarray, n: int = n, a: np.ndarray = a, b: np.ndarray = b) -> np.ndarray:
+            return np.asarray(v[n:] - (a @ v[:n] - b))
+
+        cons = [{"type": "ineq", "fun": slack}]
+        ref = sp_minimize(cost, np.zeros(n + p), constraints=cons, method="SLSQP",
+                          bounds=[(-1.5, 1.5)] * n + [(0, None)] * p,
+                          options={"ftol": 1e-12, "maxiter": 500})
+        ours = float(0.5 * u @ h @ u + g @ u + mu * np.sum(np.maximum(a @ u - b, 0.0)))
+        assert np.all(np.abs(u) <= 1.5 + 1e-12) and np.all((lam >= 0) & (lam <= mu))
+        assert ours <= ref.fun + 1e-5 * max(1.0, abs(ref.fun))
+        if feasible and np.max(a @ ref.x[:n] - b) <= 1e-6:
+            assert np.max(a @ u - b) <= 1e-6
+
+
+def test_overshoot_constraint_holds_in_the_mpcs_own_prediction() -> None:
+    """Every cycle of a step on the oracle model: the plan's predicted T_c at the constraint
+    points does not pass r + d (the plan is re-derived from the QP the MPC solved)."""
+    from tecctl.control import mpc as mpc_mod
+
+    seen: list[float] = []
+    real = mpc_mod.solve_soft_qp
+
+    def spy(h: np.ndarray, g: np.ndarray, a: np.ndarray, b: np.ndarray, *args: object,
+            **kw: object) -> tuple[np.ndarray, np.ndarray, int]:
+        u, lam, it = real(h, g, a, b, *args, **kw)  # type: ignore[arg-type]
+        seen.append(float(np.max(a @ u - b)))
+        return u, lam, it
+
+    p = module_params("butterfly", "SN0001")
+    scen = Scenario("s", "", 1.5, 25.0, [(0.0, 25.0), (0.3, 27.0)])
+    over = {}
+    for limit in (None, 20.0):
+        mpc_mod.solve_soft_qp = spy
+        try:
+            ctrl = MpcController(p, mpc_estimator(p), "mpc-oracle", overshoot_mk=limit)
+            with SimDriver(preset="butterfly", module="SN0001") as drv:
+                over[limit] = run_closed_loop(drv, ctrl, scen).metrics["overshoot_mk"]
+        finally:
+            mpc_mod.solve_soft_qp = real
+    assert seen, "the constraint never bound: the test does not exercise it"
+    # met in the model's prediction while it can be: the plans of the step's first cycles (later
+    # ones start from an overshoot the linearised model did not foresee, and are infeasible)
+    prefix = list(itertools.takewhile(lambda v: v <= 1e-4, seen))
+    assert len(prefix) >= 5
+    # on the plant it helps but (linearisation error, see MpcController) not yet to 20 mK
+    assert over[20.0] < 0.6 * over[None]

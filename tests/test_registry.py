@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from tecctl.cli import app
 from tecctl.control import registry
-from tecctl.control.build import build_controller
+from tecctl.control.build import build_controller, choose_auto
 from tecctl.control.controllers import PidController
 from tecctl.control.estimated import EstimatedHybridController, FilteredController
 from tecctl.control.loop import run_closed_loop
@@ -75,7 +75,7 @@ def test_every_name_builds_from_its_declared_needs_and_only_those(name: str) -> 
     assert s.name == name and s.description
     full = full_resources()
     ctrl = build_controller(name, full)
-    assert ctrl.name == name
+    assert ctrl.name == (choose_auto(full)[0] if name == registry.AUTO else name)
     ctrl.reset(25.0, 0.1)
     u = ctrl.update(25.5, 25.0, 0.1, 0.01)
     assert np.isfinite(u) and abs(u) <= 1.5

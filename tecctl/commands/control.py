@@ -51,20 +51,28 @@ def metrics_table(title: str, rows: dict[str, dict[str, Any]]) -> Table:
     present = [(k, h) for k, h in cols if any(k in r for r in rows.values())]
     t = Table(title=title)
     t.add_column("controller")
+    # a --compare row that could not run says why instead of its metrics
+    failures = any(r.get("status", "ok") != "ok" for r in rows.values())
+    if failures:
+        t.add_column("status")
     for _, h in present:
         t.add_column(h, justify="right")
     for name, r in rows.items():
-        t.add_row(name, *(_fmt(r.get(k, float("nan"))) for k, _ in present))
+        status = [f"failed: {r.get('reason', '')}" if r.get("status", "ok") != "ok" else "ok"]
+        t.add_row(name, *(status if failures else []),
+                  *(_fmt(r.get(k, float("nan"))) for k, _ in present))
     return t
 
 
 def control(
     controller: Annotated[str, typer.Option("--controller", "-c",
-                                            help="mpc (default: tecctl's best, see "
-                                                 "benchmarks/reports/baselines.md), pid, is-pid, "
+                                            help="auto (default: mpc when --model holds a "
+                                                 "validated identified model, else autotuned-pid "
+                                                 "with --gains, else the paper's pid; says which), "
+                                                 "mpc, pid, is-pid, "
                                                  "<surrogate>+pid (pinn, nn, physfeat, arxk, arx, "
                                                  "ridge), ukf+ff+pid, ekf+ff+pid, autotuned-pid "
-                                                 "or mpc-oracle (sim).")] = "mpc",
+                                                 "or mpc-oracle (sim).")] = "auto",
     scenario: Annotated[str, typer.Option("--scenario", "-s",
                                           help="step, tracking, disturbance, … or a TOML path.")
                         ] = "step",
@@ -114,6 +122,9 @@ def control(
     gains: Annotated[Path | None, typer.Option(
         help="autotuned-pid: gains file from `tecctl tune` (on sim, without it the module is "
              "tuned first, on the same driver and options as the run).")] = None,
+    overshoot_mk: Annotated[float | None, typer.Option(
+        help="mpc: constrain the predicted overshoot of a setpoint step to this many mK "
+             "(minus a 5 mK model-error margin); default unconstrained.")] = None,
 ) -> None:
     """Run a controller in closed loop at 100 Hz against the simulator or a board, and measure it.
 
@@ -121,11 +132,9 @@ def control(
     stability (peak-to-peak), overshoot, peak disturbance deviation and recovery time.
     """
     from tecctl.control.build import build_controller
-    from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
     from tecctl.control.plantcontrols import require_plant_controls
     from tecctl.control.scenarios import load_scenario
     from tecctl.driver import get_driver_class
-    from tecctl.log.writer import LogWriter
 
     with error_edge():
         names = [c.strip() for c in compare.split(",")] if compare else [controller]
@@ -142,82 +151,146 @@ def control(
                                 interface=interface, channel=channel, timeout=timeout)
 
         require_plant_controls(scen, make_driver())  # before anything runs or is tuned
-        resources = controller_resources(names, model, estimator, meas_noise_mk, q_dist, q_boost,
-                                         gains, cls.simulated, preset, module, make_driver)
+        if overshoot_mk is not None and not overshoot_mk > 5.0:
+            raise ConfigError("--overshoot-mk must be > 5 (the MPC keeps 5 mK for model error)")
+
+        def resources_for(row: list[str]) -> Any:
+            res = controller_resources(row, model, estimator, meas_noise_mk, q_dist, q_boost,
+                                       gains, cls.simulated, preset, module, make_driver)
+            res.overshoot_mk = overshoot_mk
+            return res
+
+        compared = len(names) > 1
+        # one row that cannot run (a refused model, a trip) must not cost the others theirs
+        resources = None if compared else resources_for(names)
         results: dict[str, Any] = {}
+        failed: dict[str, dict[str, Any]] = {}
+        chosen: dict[str, Any] = {}
         for name in names:
-            ctrl = build_controller(name, resources)
-            label = ctrl.name  # with --estimator: NAME+ukf
-            drv = make_driver()
-            writer = None
-            if log is not None:
-                path = log / label.replace("+", "_") if len(names) > 1 else log
-                writer = LogWriter(path, {
-                    "kind": "control", "module": module, "driver": driver, "controller": label,
-                    "preset": preset if cls.simulated else None, "scenario": scen.to_dict(),
-                    "sample_period_s": 0.01, "limits": limits.__dict__,
-                }, with_truth=cls.simulated, force=force, extra_columns=CONTROL_COLUMNS)
-            complete, reason = False, "interrupted"
             try:
-                with drv, Progress(TextColumn(f"[bold]{label}[/] {{task.description}}"), BarColumn(),
-                                   TimeElapsedColumn(), console=err_console,
-                                   transient=True) as bar:
-                    task = bar.add_task("", total=scen.duration)
-
-                    def show(t: float, tc: float, u: float, task: Any = task) -> None:
-                        bar.update(task, completed=t,
-                                   description=f"t={t:6.1f}s Tc={tc:7.3f}°C I={u:+.3f}A")
-
-                    if writer is not None:
-                        writer.meta["device"] = drv.describe()
-                    res = run_closed_loop(drv, ctrl, scen, writer=writer, progress=show,
-                                          preroll_s=0.0 if cls.simulated else preroll)
-                complete, reason = True, "completed"
-            except LimitTrip as exc:
-                reason = f"limit trip: {exc}"
-                raise
+                row_res = resources_for([name]) if compared else resources
+                resources = row_res
+                label, res = _run_row(name, row_res, build_controller, make_driver, scen,
+                                      log, len(names), module, driver, preset, cls, limits,
+                                      force, preroll, chosen)
             except TecctlError as exc:
-                reason = f"{type(exc).__name__}: {exc}"
-                raise
-            except KeyboardInterrupt:
-                reason = "interrupted (Ctrl-C)"
-                raise
-            except Exception as exc:  # a bug: keeps its traceback, but the log says what ended it
-                reason = f"unexpected {type(exc).__name__}: {exc}"
-                raise
-            finally:
-                if writer is not None:
-                    writer.close(complete, reason)
-                    if not complete:
-                        err_console.print(f"[yellow]{writer.n_samples} samples kept in "
-                                          f"{writer.path} (marked incomplete)[/]")
+                if not compared:
+                    raise
+                failed[name] = {"status": "failed", "reason": f"{type(exc).__name__}: {exc}",
+                                "exit_code": exc.exit_code}
+                err_console.print(f"[yellow]warning: {name}: {exc}[/]", highlight=False)
+                continue
             results[label] = res
-        rows = {n: {**r.metrics, **r.timing()} for n, r in results.items()}
-        _, why = try_record(record, "control", serial=module, station=station, lot=lot,
-                            model_path=model, model_sha256=artifact_sha256(model) if model else None,
-                            metrics=rows, details={"scenario": scen.name, "driver": driver,
-                                                   "controllers": list(rows), "log": str(log)})
-        if why is not None:
-            err_console.print(f"[yellow]warning: run not recorded in the calibration record: {why}[/]")
-        if plot is not None:
-            from tecctl.control.plots import plot_runs
+        rows: dict[str, dict[str, Any]] = {
+            n: {"status": "ok", **r.metrics, **r.timing()} for n, r in results.items()}
+        rows.update(failed)
+        _record_and_report(rows, results, record, try_record, artifact_sha256, model, module,
+                           station, lot, scen, driver, log, plot, json_out, resources, chosen,
+                           f"{scen.name} on {driver} {module or preset}")
+        if failed:
+            raise typer.Exit(max(int(f["exit_code"]) for f in failed.values()))
 
-            plot_runs(results, f"{scen.name} on {driver} {module or preset}", plot)
-        if json_out:
-            print_json({"scenario": scen.name, "driver": driver, "module": module,
-                        "controllers": rows, **estimator_json(resources)})
-        else:
-            out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
-            worst = max(results.values(), key=lambda r: r.timing()["jitter_p99_ms"]).timing()
-            out_console.print(f"[dim]scored on {next(iter(rows.values()))['scored_on']}; cycle-start jitter "
-                              f"p50 {worst['jitter_p50_ms']:.3f} ms, p99 "
-                              f"{worst['jitter_p99_ms']:.3f} ms; overruns "
-                              f"{sum(int(r.overruns) for r in results.values())}[/]")
-            est = [f"{n} Tm {r['tm_est_rmse_mk']:.2f} / Th {r['th_est_rmse_mk']:.2f}"
-                   for n, r in rows.items() if "tm_est_rmse_mk" in r]
-            if est:
-                out_console.print(f"[dim]hidden-node estimation RMSE vs the true nodes (mK): "
-                                  f"{'; '.join(est)}[/]")
+
+def _run_row(name: str, resources: Any, build_controller: Any, make_driver: Any, scen: Any,
+             log: Path | None, n_rows: int, module: str | None, driver: str, preset: str,
+             cls: Any, limits: Any, force: bool, preroll: float, chosen: dict[str, Any]
+             ) -> tuple[str, Any]:
+    """Build ``name`` and run it once on a fresh driver; returns (label, LoopResult)."""
+    from tecctl.control.build import choose_auto
+    from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
+    from tecctl.control.registry import AUTO
+    from tecctl.log.writer import LogWriter
+
+    if name == AUTO:
+        used, why = choose_auto(resources)
+        chosen[AUTO] = {"controller_used": used, "fallback_reason": why}
+        if why is not None:
+            err_console.print(f"[yellow]auto: running {used}, not mpc: {why}[/]", highlight=False)
+    ctrl = build_controller(name, resources)
+    label = ctrl.name  # with --estimator: NAME+ukf
+    drv = make_driver()
+    writer = None
+    if log is not None:
+        path = log / label.replace("+", "_") if n_rows > 1 else log
+        writer = LogWriter(path, {
+            "kind": "control", "module": module, "driver": driver, "controller": label,
+            "preset": preset if cls.simulated else None, "scenario": scen.to_dict(),
+            "sample_period_s": 0.01, "limits": limits.__dict__,
+        }, with_truth=cls.simulated, force=force, extra_columns=CONTROL_COLUMNS)
+    complete, reason = False, "interrupted"
+    try:
+        with drv, Progress(TextColumn(f"[bold]{label}[/] {{task.description}}"), BarColumn(),
+                           TimeElapsedColumn(), console=err_console,
+                           transient=True) as bar:
+            task = bar.add_task("", total=scen.duration)
+
+            def show(t: float, tc: float, u: float, task: Any = task) -> None:
+                bar.update(task, completed=t,
+                           description=f"t={t:6.1f}s Tc={tc:7.3f}°C I={u:+.3f}A")
+
+            if writer is not None:
+                writer.meta["device"] = drv.describe()
+                if name == AUTO:
+                    writer.meta.update(chosen[AUTO])
+            res = run_closed_loop(drv, ctrl, scen, writer=writer, progress=show,
+                                  preroll_s=0.0 if cls.simulated else preroll)
+        complete, reason = True, "completed"
+    except LimitTrip as exc:
+        reason = f"limit trip: {exc}"
+        raise
+    except TecctlError as exc:
+        reason = f"{type(exc).__name__}: {exc}"
+        raise
+    except KeyboardInterrupt:
+        reason = "interrupted (Ctrl-C)"
+        raise
+    except Exception as exc:  # a bug: keeps its traceback, but the log says what ended it
+        reason = f"unexpected {type(exc).__name__}: {exc}"
+        raise
+    finally:
+        if writer is not None:
+            writer.close(complete, reason)
+            if not complete:
+                err_console.print(f"[yellow]{writer.n_samples} samples kept in "
+                                  f"{writer.path} (marked incomplete)[/]")
+    return label, res
+
+
+def _record_and_report(rows: dict[str, dict[str, Any]], results: dict[str, Any], record: Any,
+                       try_record: Any, artifact_sha256: Any, model: Path | None,
+                       module: str | None, station: str | None, lot: str | None, scen: Any,
+                       driver: str, log: Path | None, plot: Path | None, json_out: bool,
+                       resources: Any, chosen: dict[str, Any], plot_title: str) -> None:
+    """The calibration record, the plot and the table or ``--json`` of a run."""
+    _, why = try_record(record, "control", serial=module, station=station, lot=lot,
+                        model_path=model, model_sha256=artifact_sha256(model) if model else None,
+                        metrics=rows, details={"scenario": scen.name, "driver": driver,
+                                               "controllers": list(rows), "log": str(log)})
+    if why is not None:
+        err_console.print(f"[yellow]warning: run not recorded in the calibration record: {why}[/]")
+    if plot is not None and results:
+        from tecctl.control.plots import plot_runs
+
+        plot_runs(results, plot_title, plot)
+    if json_out:
+        print_json({"scenario": scen.name, "driver": driver, "module": module,
+                    "controllers": rows, **chosen.get("auto", {}),
+                    **(estimator_json(resources) if resources is not None else {})})
+    else:
+        out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
+        if not results:
+            return
+        worst = max(results.values(), key=lambda r: r.timing()["jitter_p99_ms"]).timing()
+        scored = next(r for r in rows.values() if "scored_on" in r)["scored_on"]
+        out_console.print(f"[dim]scored on {scored}; cycle-start jitter "
+                          f"p50 {worst['jitter_p50_ms']:.3f} ms, p99 "
+                          f"{worst['jitter_p99_ms']:.3f} ms; overruns "
+                          f"{sum(int(r.overruns) for r in results.values())}[/]")
+        est = [f"{n} Tm {r['tm_est_rmse_mk']:.2f} / Th {r['th_est_rmse_mk']:.2f}"
+               for n, r in rows.items() if "tm_est_rmse_mk" in r]
+        if est:
+            out_console.print(f"[dim]hidden-node estimation RMSE vs the true nodes (mK): "
+                              f"{'; '.join(est)}[/]")
 
 
 def estimator_json(resources: Any) -> dict[str, Any]:
@@ -233,7 +306,7 @@ def controller_resources(names: list[str], model: Path | None, estimator: str | 
                          make_driver: Any) -> Any:
     """What the registry says ``names`` need: from the model directory, ``--gains`` (on sim
     without it, a relay tune on the run's own driver and options) and, on sim, the oracle."""
-    from tecctl.control.registry import GAINS, ORACLE, requirements
+    from tecctl.control.registry import AUTO, GAINS, ORACLE, requirements
     from tecctl.control.resources import load_model_resources, noise_options
 
     needs = requirements(names, estimator)
@@ -250,6 +323,19 @@ def controller_resources(names: list[str], model: Path | None, estimator: str | 
             res.tuning = tune_on_driver(make_driver(), preset, module)
         else:
             raise ConfigError("autotuned-pid needs --gains FILE (run `tecctl tune` on the board)")
+    if AUTO in names:  # it runs mpc on a validated model, else a PID: whatever is at hand
+        if model is not None and res.greybox is None:
+            from tecctl.surrogate.artifact import load_greybox
+
+            try:
+                found = load_greybox(model)
+                res.greybox, res.greybox_validation = found.params, dict(found.validation)
+            except ConfigError as exc:
+                err_console.print(f"[dim]auto: {exc}[/]", highlight=False)
+        if gains is not None and res.tuning is None:
+            from tecctl.control.autotune import TuneResult
+
+            res.tuning = TuneResult.load(gains)
     if ORACLE in needs:
         if not simulated:
             raise ConfigError("mpc-oracle uses the simulator's true module parameters; sim only")

@@ -9,10 +9,14 @@ from __future__ import annotations
 from tecctl.control.base import Controller
 from tecctl.control.estimated import FilteredController, StateEstimate
 from tecctl.control.registry import (
+    AUTO,
     GREYBOX,
     ControllerResources,
+    ControllerSpec,
+    StateEstimator,
     check_estimator,
     describe_need,
+    register,
     requirements,
     spec,
 )
@@ -36,6 +40,11 @@ def build_controller(name: str, resources: ControllerResources) -> Controller:
     missing = requirements([name], kind) - resources.provides()
     if missing:
         raise _missing(name, missing)
+    why = resources.greybox_refusal()
+    if GREYBOX in s.requires and why is not None:
+        raise ConfigError(f"controller {name!r} refuses the identified model: it failed "
+                          f"validation ({why}); refit with a longer or different sweep "
+                          f"(`tecctl excite` + `tecctl fit`), or run `-c pid` / `-c autotuned-pid`")
     if s.estimators:
         own = kind or s.estimators[0]
         if own not in s.estimators:
@@ -54,3 +63,28 @@ def build_controller(name: str, resources: ControllerResources) -> Controller:
     assert resources.greybox is not None  # checked above
     return FilteredController(ctrl, StateEstimate(kind, resources.greybox,
                                                   **resources.noise.kwargs()))
+
+
+def choose_auto(resources: ControllerResources) -> tuple[str, str | None]:
+    """What ``auto`` runs: ``mpc`` when the identified model validated, else the verified
+    auto-tuned PID when gains are at hand, else the paper's fixed PID. Returns (controller,
+    why it fell back; None for ``mpc``)."""
+    if resources.greybox is None:
+        why = "no identified model (--model DIR from `tecctl fit`)"
+    elif not resources.greybox_validated:
+        why = f"the identified model failed validation ({resources.greybox_refusal()})"
+    else:
+        return "mpc", None
+    if resources.tuning is not None:
+        return "autotuned-pid", why
+    return "pid", why
+
+
+def _build_auto(resources: ControllerResources, state: StateEstimator | None) -> Controller:
+    name, _ = choose_auto(resources)
+    return build_controller(name, resources)
+
+
+register(ControllerSpec(AUTO, frozenset(), _build_auto,
+                        "the default: mpc on a validated model, else autotuned-pid (with gains) "
+                        "or the paper's pid, saying so"))

@@ -406,7 +406,7 @@ def mpc_estimator(params: PlantParams, kind: str = "ekf",
 def _mpc_builder(name: str) -> Any:
     def build(res: ControllerResources, state: StateEstimator | None) -> Controller:
         assert state is not None  # the registry builds it (spec.estimators is not empty)
-        return MpcController(state.params, state, name, dt=res.dt)
+        return MpcController(state.params, state, name, dt=res.dt, overshoot_mk=res.overshoot_mk)
     return build
 
 

@@ -49,6 +49,8 @@ SURROGATE_VARIANTS = ("pinn", "nn", "physfeat", "arxk", "arx", "ridge")
 ESTIMATORS = ("ukf", "ekf")
 
 GREYBOX, GAINS, ORACLE = "greybox", "gains", "oracle"
+#: the default controller: ``mpc`` on a validated model, else a robust PID (tecctl.control.build)
+AUTO = "auto"
 
 
 def surrogate_need(variant: str) -> str:
@@ -66,6 +68,7 @@ _MODULES: dict[str, str] = {
     "autotuned-pid": "tecctl.control.autotune",
     "mpc": "tecctl.control.mpc",
     "mpc-oracle": "tecctl.control.mpc",
+    AUTO: "tecctl.control.build",
 }
 
 # what each requirement asks of the user, for the one-line error
@@ -113,22 +116,43 @@ class ControllerResources:
 
     :param surrogates: ``tecctl fit`` predictors by variant (``"pinn"``, ``"nn"``, …).
     :param greybox: the identified three-node model (also what every estimator filters with).
+    :param greybox_validation: its validation verdict (``GreyBoxResult.validation``) when it
+        came from a ``tecctl fit`` artifact ({} for one written before verdicts existed: not
+        validated); None for parameters handed in directly (a test, a benchmark), trusted.
     :param tuning: the autotune result of ``autotuned-pid``.
     :param oracle: the simulated module's true parameters (``mpc-oracle``).
     :param estimator: ``--estimator``: the kind to filter with (see the module docstring).
     :param noise: estimator noise settings over each controller's own defaults.
     :param gains: PID gains of ``pid``, ``is-pid`` and the hybrids (default: the paper's).
     :param dt: control period (s).
+    :param overshoot_mk: the MPC's overshoot limit (see :class:`tecctl.control.mpc.MpcController`).
     """
 
     surrogates: dict[str, Any] = field(default_factory=dict)
     greybox: PlantParams | None = None
+    greybox_validation: dict[str, Any] | None = None
     tuning: TuneResult | None = None
     oracle: PlantParams | None = None
     estimator: str | None = None
     noise: NoiseOptions = field(default_factory=NoiseOptions)
     gains: Gains | None = None
     dt: float = 0.01
+    #: ``--overshoot-mk``: the MPC's overshoot constraint (mK); None: unconstrained
+    overshoot_mk: float | None = None
+
+    @property
+    def greybox_validated(self) -> bool:
+        """Whether a model-based controller may plan with :attr:`greybox`."""
+        return self.greybox is not None and (
+            self.greybox_validation is None or bool(self.greybox_validation.get("ok", False)))
+
+    def greybox_refusal(self) -> str | None:
+        """Why :attr:`greybox` fails validation (None when it does not)."""
+        if self.greybox is None or self.greybox_validated:
+            return None
+        assert self.greybox_validation is not None
+        return str(self.greybox_validation.get(
+            "reason", "no validation verdict (a model fitted before verdicts existed)"))
 
     def provides(self) -> set[str]:
         """The requirements these resources meet."""

@@ -72,5 +72,6 @@ def load_model_resources(needs: set[str], model: Path | None, estimator: str | N
     if GREYBOX in needs:
         from tecctl.surrogate.artifact import load_greybox
 
-        res.greybox = load_greybox(model).params
+        found = load_greybox(model)
+        res.greybox, res.greybox_validation = found.params, dict(found.validation)
     return res
