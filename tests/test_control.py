@@ -301,3 +301,14 @@ def test_compare_with_an_impossible_row_still_runs_the_others(tmp_path) -> None:
         assert rows[name]["status"] == "ok" and rows[name]["rmse_mk"] > 0
     res = runner.invoke(app, ["control", "--compare", "pid,mpc", "-s", short_step_file(tmp_path)])
     assert res.exit_code == 2 and "failed" in res.stdout and "Traceback" not in res.output
+
+
+def test_supervisor_events_reach_json_and_log_and_can_be_turned_off(tmp_path) -> None:
+    scen = short_step_file(tmp_path)
+    res = runner.invoke(app, ["control", "-c", "pid", "-s", scen, "--json", "--log",
+                              str(tmp_path / "sup")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["controllers"]["pid"]["supervisor_events"] == []
+    assert load_log(tmp_path / "sup").meta["supervisor_events"] == []
+    res = runner.invoke(app, ["control", "-c", "pid", "-s", scen, "--json", "--no-supervisor"])
+    assert res.exit_code == 0 and "supervisor_events" not in json.loads(res.stdout)["controllers"]["pid"]

@@ -122,6 +122,9 @@ def control(
     gains: Annotated[Path | None, typer.Option(
         help="autotuned-pid: gains file from `tecctl tune` (on sim, without it the module is "
              "tuned first, on the same driver and options as the run).")] = None,
+    no_supervisor: Annotated[bool, typer.Option(
+        "--no-supervisor", help="Run the controller raw, without the online supervisor that "
+                                "switches to a safe PID when the loop goes wrong.")] = False,
     overshoot_mk: Annotated[float | None, typer.Option(
         help="mpc: constrain the predicted overshoot of a setpoint step to this many mK "
              "(minus a 5 mK model-error margin); default unconstrained.")] = None,
@@ -172,7 +175,7 @@ def control(
                 resources = row_res
                 label, res = _run_row(name, row_res, build_controller, make_driver, scen,
                                       log, len(names), module, driver, preset, cls, limits,
-                                      force, preroll, chosen)
+                                      force, preroll, chosen, not no_supervisor)
             except TecctlError as exc:
                 if not compared:
                     raise
@@ -182,7 +185,9 @@ def control(
                 continue
             results[label] = res
         rows: dict[str, dict[str, Any]] = {
-            n: {"status": "ok", **r.metrics, **r.timing()} for n, r in results.items()}
+            n: {"status": "ok", **r.metrics, **r.timing(),
+                **({"supervisor_events": r.supervisor_events} if not no_supervisor else {})}
+            for n, r in results.items()}
         rows.update(failed)
         _record_and_report(rows, results, record, try_record, artifact_sha256, model, module,
                            station, lot, scen, driver, log, plot, json_out, resources, chosen,
@@ -193,8 +198,8 @@ def control(
 
 def _run_row(name: str, resources: Any, build_controller: Any, make_driver: Any, scen: Any,
              log: Path | None, n_rows: int, module: str | None, driver: str, preset: str,
-             cls: Any, limits: Any, force: bool, preroll: float, chosen: dict[str, Any]
-             ) -> tuple[str, Any]:
+             cls: Any, limits: Any, force: bool, preroll: float, chosen: dict[str, Any],
+             supervise: bool) -> tuple[str, Any]:
     """Build ``name`` and run it once on a fresh driver; returns (label, LoopResult)."""
     from tecctl.control.build import choose_auto
     from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
@@ -208,6 +213,15 @@ def _run_row(name: str, resources: Any, build_controller: Any, make_driver: Any,
             err_console.print(f"[yellow]auto: running {used}, not mpc: {why}[/]", highlight=False)
     ctrl = build_controller(name, resources)
     label = ctrl.name  # with --estimator: NAME+ukf
+    if supervise:
+        from tecctl.control.base import Gains
+        from tecctl.control.supervisor import Supervisor
+
+        tuned = resources.tuning
+        safe = None if tuned is None else Gains(tuned.kp, tuned.ki, tuned.kd, tuned.limit_a)
+        ctrl = Supervisor(ctrl, safe, safe_name="pid" if tuned is None else "autotuned-pid",
+                          disturbance_windows=tuple((d.start, d.start + d.duration)
+                                                    for d in scen.disturbances))
     drv = make_driver()
     writer = None
     if log is not None:
@@ -248,7 +262,13 @@ def _run_row(name: str, resources: Any, build_controller: Any, make_driver: Any,
         reason = f"unexpected {type(exc).__name__}: {exc}"
         raise
     finally:
+        events = list(getattr(ctrl, "events", []))
+        for ev in events:
+            err_console.print(f"[yellow]warning: supervisor: {label} -> {ev['to']} at "
+                              f"t={ev['t_s']:.2f} s: {ev['reason']}[/]", highlight=False)
         if writer is not None:
+            if supervise:
+                writer.meta["supervisor_events"] = events
             writer.close(complete, reason)
             if not complete:
                 err_console.print(f"[yellow]{writer.n_samples} samples kept in "

@@ -46,6 +46,8 @@ class LoopResult:
     #: a controller's estimates of the hidden nodes (``.last["tm_est"]``, ``["th_est"]``), if any
     tm_est: np.ndarray | None = None
     th_est: np.ndarray | None = None
+    #: a supervised run's switches to the safe PID (t_s, reason, from, to); see supervisor.py
+    supervisor_events: list[dict[str, Any]] = field(default_factory=list)
 
     def timing(self) -> dict[str, float]:
         j, c = np.abs(self.jitter_s), self.compute_s
@@ -152,4 +154,5 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
         res.metrics["tm_est_rmse_mk"] = 1e3 * float(np.sqrt(np.mean((est[:, 0] - res.tm_true) ** 2)))
         res.metrics["th_est_rmse_mk"] = 1e3 * float(np.sqrt(np.mean((est[:, 1] - res.th_true) ** 2)))
     res.metrics["scored_on"] = "true Tc (simulator)" if has_truth else "measured Tc"
+    res.supervisor_events = list(getattr(controller, "events", []))
     return res

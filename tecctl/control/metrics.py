@@ -88,7 +88,7 @@ def compute_metrics(t: np.ndarray, tc: np.ndarray, scenario: Scenario, ss_window
         events = [*scenario.events(), scenario.duration]
         peaks, recs = [], []
         for d in scenario.disturbances:
-            nxt = min(ev for ev in events if ev > d.start)
+            nxt = min((ev for ev in events if ev > d.start), default=scenario.duration)
             m = (t >= d.start) & (t < nxt)
             if not m.any():
                 continue
