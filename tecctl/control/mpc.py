@@ -35,6 +35,21 @@ Every cycle (10 ms):
    library: a general QP stack (cvxpy, do-mpc/CasADi) costs milliseconds of set-up per call;
    OSQP would fit, but a box-only 15-variable QP is a few 15×15 solves in numpy (tens of µs),
    with no dependency and an exact answer (no ADMM tolerance).
+6. **Overshoot constraint** (``overshoot_mk``, ``--overshoot-mk``; off by default for now).
+   Predicted T_c may not pass the setpoint by more than ``overshoot_mk − model_margin_mk``:
+   for a step up T_c,k ≤ r + d, for a step down T_c,k ≥ r − d (direction from the sign of
+   r − T̂_c; inside the ±10 mK band both sides), at every block end and at up to 4 equally
+   spaced points inside each block (every period in the short ones), so the fast node cannot
+   pass between them. The constraint is soft with an exact L1 penalty (feasible under model
+   error). When the box-only optimum already meets it, that optimum is the answer (the
+   default path, unchanged); otherwise :func:`solve_soft_qp` solves it by the method of
+   multipliers (the hinge's Moreau envelope, C¹ piecewise quadratic, minimised over the box by
+   the same projected Newton). Why not the dual: it is box-constrained in the multipliers, but
+   with ~100 rows on 15 variables and cond(H) ≈ 1e10 its Newton systems are singular and it did
+   not converge in a real-time budget; the augmented Lagrangian keeps H's own conditioning.
+   Limitation: one linearisation per cycle (Jacobian at the last current) mispredicts the
+   butterfly mount's pre-heating at ±1.5 A, so even on the true model the step still overshoots
+   (~80 mK instead of ~350 mK): per-block Jacobians are the next step.
 
 ``mpc`` uses the grey-box model that ``tecctl fit`` identified (requirement ``greybox``);
 ``mpc-oracle`` (simulator only, for the bounds study) uses the module's true parameters
