@@ -21,7 +21,8 @@ from tecctl.fitting import FitOptions, FitSummary, fit_module
 
 # One 40 s run per sweep: the grey-box identification has no run to hold out, so it warns
 # "not validated" on its own (no patching, so it warns in a spawned worker too).
-NOT_VALIDATED = "grey-box model not validated (no held-out run in this sweep)"
+NOT_VALIDATED = ("grey-box model NOT validated: no held-out run to validate on (stored, marked not "
+                 "validated; model-based controllers refuse it)")
 OPTS = FitOptions(budget="50", model="arxk", seed=1, greybox=True)
 
 
@@ -46,7 +47,8 @@ def test_fit_module_returns_warnings_and_prints_nothing(
                    progress=lambda stage, f: stages.append(stage))
     assert capfd.readouterr() == ("", "")  # neither stdout nor stderr, at the file descriptors
     assert isinstance(s, FitSummary) and s.warnings == [NOT_VALIDATED]
-    assert s.greybox_ok and not np.isfinite(s.greybox["validation_rmse_mk"])  # type: ignore[index]
+    # a one-run sweep has no held-out run: the model is stored but never counts as validated
+    assert not s.greybox_ok and not np.isfinite(s.greybox["validation_rmse_mk"])  # type: ignore[index]
     assert s.module == "SN0301" and s.model_sha256 == artifact_sha256(tmp_path / "m")
     assert s.verdict is None and set(s.models) == {"arxk"}
     assert s.models["arxk"].budget["n"] == 50 and np.isfinite(s.models["arxk"].metrics["r2"])
