@@ -13,6 +13,7 @@ and a non-zero exit; everything else is a bug and keeps its traceback.
      |    |    +-- DeviceError          the board answered with an error code
      |    +-- DriverTimeout         no (valid) reply in time, after retries
      +-- LimitTrip              a safety limit (current clamp, Tc window) stopped the run
+ +-- VerificationFailed     tuned gains failed their own closed-loop check (exit 5)
  +-- DatabaseError          the calibration record (tecctl.db): unreadable, newer schema, locked
 """
 
@@ -64,6 +65,17 @@ class DriverTimeout(DriverError):
 
 class LimitTrip(TecctlError):
     exit_code = 4
+
+
+class VerificationFailed(TecctlError):
+    """``tecctl tune``'s gains failed their closed-loop check on every try (nothing written);
+    ``verification`` (a :class:`~tecctl.control.tuning.Verification`) holds the tries."""
+
+    exit_code = 5
+
+    def __init__(self, message: str, verification: object = None) -> None:
+        super().__init__(message)
+        self.verification = verification
 
 
 class DatabaseError(TecctlError):

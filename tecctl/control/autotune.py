@@ -67,10 +67,13 @@ def driver_period(driver: object, default: float = 0.01) -> float:
 
 
 # -- rules -----------------------------------------------------------------------------------
-def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01
-                ) -> tuple[float, float, float, float, float]:
-    """(Kp, Ki, Kd, b, Tf) from a FOPDT by ``rule`` (see the module docstring)."""
+def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01,
+                tau_c_s: float | None = None) -> tuple[float, float, float, float, float]:
+    """(Kp, Ki, Kd, b, Tf) from a FOPDT (or SOPDT, ``model.tau2_s`` > 0) by ``rule`` (see the
+    module docstring). ``tau_c_s``: SIMC's closed-loop time constant (default: the delay, the
+    rule's tight setting; never below one period)."""
     k, t, lag = model.gain_k_per_a, model.tau_s, max(model.delay_s, dt)
+    t2 = max(model.tau2_s, 0.0)
     if not (k > 0 and t > 0):
         raise ConfigError(f"identified model is not usable for tuning (K={k:g}, T={t:g})")
     if rule == "amigo":
@@ -79,15 +82,33 @@ def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01
         td = 0.5 * lag * t / (0.3 * lag + t)
         b = 0.0 if lag / (lag + t) <= 0.5 else 1.0
     elif rule == "simc":
-        tc = lag
-        kp = t / (k * (tc + lag))
-        ti = min(t, 4.0 * (tc + lag))
-        td = 0.0
+        tc = max(lag if tau_c_s is None else tau_c_s, dt)
+        kc = t / (k * (tc + lag))
+        tauc_i = min(t, 4.0 * (tc + lag))
+        # SOPDT: the series PID's derivative cancels the second lag, τ_D = T2; as the parallel
+        # (ideal) form the PID runs: Kp = Kc(1 + τ_D/τ_I), Ti = τ_I + τ_D, Td = τ_I τ_D/(τ_I + τ_D)
+        kp = kc * (1.0 + t2 / tauc_i)
+        ti = tauc_i + t2
+        td = tauc_i * t2 / (tauc_i + t2)
         b = 1.0
     else:
         raise ConfigError(f"unknown tuning rule {rule!r}; choose one of {', '.join(RULES)}")
     tf = max(td / DERIVATIVE_N, dt)
     return kp, kp / ti, kp * td, b, tf
+
+
+def tuning_from_model(model: Fopdt, method: str, rule: str, dt: float, limit_a: float,
+                      test: dict[str, Any], tau_c_s: float | None = None) -> TuneResult:
+    """The :class:`TuneResult` of ``rule`` on ``model`` (gains, anti-windup tracking time
+    Tt = √(Ti·Td), or Ti for a PI)."""
+    kp, ki, kd, b, tf = tuning_rule(model, rule, dt, tau_c_s)
+    ti = kp / ki
+    td = kd / kp
+    tt = math.sqrt(ti * td) if td > 0 else ti
+    test = {**test, "period_dt_s": dt}
+    if rule == "simc":
+        test["tau_c_s"] = max(max(model.delay_s, dt) if tau_c_s is None else tau_c_s, dt)
+    return TuneResult(method, rule, kp, ki, kd, b, tf, tt, model, test, limit_a=limit_a)
 
 
 def fopdt_from_relay(gain: float, amplitude_k: float, relay_a: float, hysteresis_k: float,
@@ -259,7 +280,8 @@ def step_test(driver: Any, setpoint: float = 25.0, step_fraction: float = 0.1,
 
 def autotune(driver: Any, method: str = "relay", rule: str = "amigo", setpoint: float = 25.0,
              **test_options: Any) -> TuneResult:
-    """Run the identification test on an *open* driver and derive the gains by ``rule``."""
+    """Run the identification test on an *open* driver and derive the gains by ``rule``
+    (unverified: :func:`tune_verified` adds the closed-loop check)."""
     dt = driver_period(driver)
     if method == "relay":
         test = relay_test(driver, setpoint, dt=dt, **test_options)
@@ -268,13 +290,7 @@ def autotune(driver: Any, method: str = "relay", rule: str = "amigo", setpoint: 
     else:
         raise ConfigError(f"unknown tuning method {method!r}; choose one of {', '.join(METHODS)}")
     model: Fopdt = test.pop("fopdt")
-    kp, ki, kd, b, tf = tuning_rule(model, rule, dt)
-    ti = kp / ki
-    td = kd / kp
-    tt = math.sqrt(ti * td) if td > 0 else ti
-    test["period_dt_s"] = dt
-    return TuneResult(method, rule, kp, ki, kd, b, tf, tt, model, test,
-                      limit_a=float(driver.limits.current_a))
+    return tuning_from_model(model, method, rule, dt, float(driver.limits.current_a), test)
 
 
 class AutotunedPid(Controller):
