@@ -7,6 +7,7 @@ import pytest
 from tecctl.control.autotune import AutotunedPid, Fopdt, TuneResult, autotune, tuning_rule
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.scenarios import Scenario
+from tecctl.errors import ConfigError
 from tecctl.plant.params import module_params
 from tecctl.plant.threenode import holding_current
 from tecctl_drivers.sim import SimDriver
@@ -30,8 +31,15 @@ def test_identifies_static_gain_and_positive_gains(method: str) -> None:
 def test_rules_documented_forms() -> None:
     m = Fopdt(10.0, 1.0, 0.1)
     kp, ki, kd, b, _ = tuning_rule(m, "simc")
-    assert kp == pytest.approx(1.0 / (10 * 0.2)) and kd == 0 and b == 1.0
+    assert kp == pytest.approx(1.0 / (10 * 0.2)) and kd == 0 and b == 0.0
     assert ki == pytest.approx(kp / 0.8)
+    # SOPDT: series PID with tau_D = T2, as the parallel form (Kc = T1/(K(tc + L)) = 0.5,
+    # tau_I = min(T1, 4(tc + L)) = 0.8)
+    kp, ki, kd, _, tf = tuning_rule(Fopdt(10.0, 1.0, 0.1, 0.2), "simc")
+    assert kp == pytest.approx(0.5 * (1 + 0.2 / 0.8)) and kp / ki == pytest.approx(1.0)
+    assert kd / kp == pytest.approx(0.8 * 0.2 / 1.0) and tf == pytest.approx(0.016)
+    # SIMC's tau_c never below two control periods, whatever delay the model claims
+    assert tuning_rule(Fopdt(10.0, 1.0, 0.0), "simc")[0] == pytest.approx(1.0 / (10 * 0.03))
     kp, ki, kd, b, _ = tuning_rule(m, "amigo")
     assert kp == pytest.approx((0.2 + 4.5) / 10) and b == 0.0
 
@@ -40,7 +48,9 @@ def test_gains_roundtrip_and_closed_loop(tmp_path) -> None:
     with SimDriver(preset="paper", module="SN0001") as drv:
         res = autotune(drv, "step", "amigo", 25.0, duration_s=15.0)
     res.save(tmp_path / "g.json")
-    back = TuneResult.load(tmp_path / "g.json")
+    with pytest.raises(ConfigError, match="no passing closed-loop check"):
+        TuneResult.load(tmp_path / "g.json")
+    back = TuneResult.load(tmp_path / "g.json", require_verified=False)
     assert back == res
     scen = Scenario("s", "", 8.0, 25.0, [(0.0, 25.0), (1.0, 26.0)])
     with SimDriver(preset="paper", module="SN0001") as drv:

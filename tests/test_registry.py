@@ -153,11 +153,17 @@ def test_cli_asks_the_registry_what_is_needed(tmp_path: Path) -> None:
                               "--json"])
     assert res.exit_code == 0, res.output
     for name, option in (("mpc", "--model"), ("physfeat+pid", "--model"),
-                         ("ridge+pid", "--model"), ("autotuned-pid", "--gains")):
+                         ("ridge+pid", "--model")):
         res = runner.invoke(app, ["control", "-c", name, "--driver", "mecom", "--port",
                                   "/dev/null-none"])
         assert res.exit_code == 2 and res.stderr.startswith("error:"), res.output
         assert option in res.stderr and "Traceback" not in res.output
+    # autotuned-pid without --gains tunes on the driver in use, a board too (said first): here
+    # the board's port does not open, a driver error
+    res = runner.invoke(app, ["control", "-c", "autotuned-pid", "--driver", "mecom", "--port",
+                              "/dev/null-none"])
+    assert res.exit_code == 3 and "Traceback" not in res.output, res.output
+    assert "on the board (mecom)" in res.stderr and "error:" in res.stderr
 
 
 def short_step(tmp_path: Path) -> Path:

@@ -112,8 +112,8 @@ def control(
     lot: LotOpt = None,
     json_out: JsonOpt = False,
     gains: Annotated[Path | None, typer.Option(
-        help="autotuned-pid: gains file from `tecctl tune` (on sim, without it the module is "
-             "tuned first, on the same driver and options as the run).")] = None,
+        help="autotuned-pid: gains file from `tecctl tune` (without it the module is tuned and "
+             "checked first, on the same driver and options as the run).")] = None,
 ) -> None:
     """Run a controller in closed loop at 100 Hz against the simulator or a board, and measure it.
 
@@ -244,12 +244,12 @@ def controller_resources(names: list[str], model: Path | None, estimator: str | 
 
         if gains is not None:
             res.tuning = TuneResult.load(gains)
-        elif simulated:
-            err_console.print(f"[dim]autotuned-pid: no --gains; running the relay test on sim "
-                              f"{module or preset} first (AMIGO)[/]")
-            res.tuning = tune_on_driver(make_driver(), preset, module)
-        else:
-            raise ConfigError("autotuned-pid needs --gains FILE (run `tecctl tune` on the board)")
+        else:  # tuned (and checked) on the driver in use, simulated or not
+            if simulated:
+                err_console.print(f"[dim]autotuned-pid: no --gains; tuning on the run's driver "
+                                  f"({module or preset}) first: relay test + AMIGO, checked in "
+                                  f"closed loop[/]")
+            res.tuning = tune_on_driver(make_driver(), preset if simulated else None, module)
     if ORACLE in needs:
         if not simulated:
             raise ConfigError("mpc-oracle uses the simulator's true module parameters; sim only")
@@ -261,11 +261,21 @@ def controller_resources(names: list[str], model: Path | None, estimator: str | 
 
 def tune_on_driver(drv: Any, preset: str | None, module: str | None, method: str = "relay",
                    rule: str = "amigo", setpoint: float = 25.0) -> Any:
-    """Autotune on ``drv`` (not yet open; opened and closed here, output off on every way out)."""
+    """Autotune on ``drv``, the driver the run uses (not yet open; opened and closed here,
+    output off on every way out), then check the gains in closed loop on it, detuning until they
+    pass (:func:`~tecctl.control.verify.verify_gains`; VerificationFailed, exit 5, if none
+    does). A board is driven by the test: that is said on stderr first."""
     from tecctl.control.autotune import autotune
+    from tecctl.control.verify import verify_gains
 
+    if not getattr(drv, "simulated", False):
+        err_console.print(f"[yellow]autotuned-pid: running the {method} test and its closed-loop "
+                          f"check on the board ({getattr(drv, 'name', type(drv).__name__)}) "
+                          f"before the run[/]")
     with drv:
         res = autotune(drv, method, rule, setpoint)
+        res.test["device"] = drv.describe()
+        res = verify_gains(drv, res, setpoint)
     res.test["module"] = module
     res.test["preset"] = preset
     return res

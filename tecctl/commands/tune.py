@@ -1,4 +1,6 @@
-"""``tecctl tune``: auto-tune a PID on the module (relay or step test) and store the gains."""
+"""``tecctl tune``: auto-tune a PID on the module (relay or step test, or a SOPDT identified from
+a sweep log), check it in closed loop on the same driver, detuning until it passes, and store the
+gains with their check (nothing is written when no try passes: exit 5)."""
 
 from __future__ import annotations
 
@@ -34,8 +36,18 @@ def tune(
     out: Annotated[Path, typer.Option("--out", "-o", help="Gains file to write (JSON).")],
     method: Annotated[str, typer.Option(help="relay (Åström–Hägglund, with hysteresis) or step "
                                              "(open-loop step, FOPDT fit).")] = "relay",
-    rule: Annotated[str, typer.Option(help="amigo (PID, setpoint weight) or simc (PI).")
-                    ] = "amigo",
+    rule: Annotated[str | None, typer.Option(
+        help="amigo (PID, setpoint weight) or simc (Skogestad: PI on a FOPDT, PID on a SOPDT); "
+             "default amigo, simc with --from-log.")] = None,
+    from_log: Annotated[Path | None, typer.Option(
+        help="Identify a SOPDT from this sweep log (`tecctl excite`; or a directory of logs) "
+             "instead of a relay/step test; the gains are still checked on --driver.")] = None,
+    check_step: Annotated[float, typer.Option(
+        help="The closed-loop check's setpoint step (K): setpoint -> +step -> back.")] = 1.0,
+    check_tries: Annotated[int, typer.Option(
+        help="Checks before giving up, each detuned by --detune from the last.")] = 6,
+    detune: Annotated[float, typer.Option(
+        help="Detune factor per failed check: Kp, Kd x f; Ti / f.")] = 0.7,
     setpoint: Annotated[float, typer.Option(help="Temperature (°C) the test runs at.")] = 25.0,
     relay_a: Annotated[float, typer.Option(help="Relay amplitude (A) around the bias.")] = 0.3,
     hysteresis_mk: Annotated[float, typer.Option(help="Relay hysteresis (mK); keep it above "
@@ -60,17 +72,32 @@ def tune(
     force: Annotated[bool, typer.Option(help="Overwrite an existing gains file.")] = False,
     json_out: JsonOpt = False,
 ) -> None:
-    """Identify the module by a relay or step test through the driver and derive PID gains by a
-    documented rule (AMIGO or SIMC); `tecctl control -c autotuned-pid --gains FILE` uses them."""
-    from tecctl.control.autotune import METHODS, autotune
+    """Identify the module (relay or step test through the driver, or --from-log a sweep), derive
+    PID gains by a documented rule (AMIGO or SIMC), and check them with a closed-loop step on the
+    same driver, detuning until the loop settles into ±10 mK with small overshoot and no
+    sustained oscillation; only gains that passed are written (else exit 5).
+    `tecctl control -c autotuned-pid --gains FILE` uses them."""
+    from tecctl.control.autotune import METHODS, RULES, autotune, driver_period, tuning_from_model
+    from tecctl.control.verify import verify_gains
     from tecctl.driver import get_driver_class
     from tecctl.errors import ConfigError
 
     with error_edge():
         if method not in METHODS:
             raise ConfigError(f"--method {method!r}: choose one of {', '.join(METHODS)}")
+        rule = rule or ("simc" if from_log is not None else "amigo")
+        if rule not in RULES:
+            raise ConfigError(f"--rule {rule!r}: choose one of {', '.join(RULES)}")
+        if check_tries < 1 or not 0.0 < detune < 1.0 or not check_step != 0.0:
+            raise ConfigError("--check-tries must be >= 1, --detune in (0, 1) and --check-step "
+                              "non-zero")
         if out.exists() and not force:
             raise ConfigError(f"{out} exists; pass --force to overwrite it")
+        model = stats = None
+        if from_log is not None:
+            from tecctl.control.fromlog import identify_from_log
+
+            model, stats = identify_from_log(from_log, setpoint)
         limits = make_limits(current_limit, tc_min, tc_max)
         cls = get_driver_class(driver)
         drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
@@ -80,8 +107,14 @@ def tune(
         if method == "relay":
             test_opts.update(relay_a=relay_a, hysteresis_k=1e-3 * hysteresis_mk)
         with drv:
-            res = autotune(drv, method, rule, setpoint, **test_opts)
+            if model is not None:
+                res = tuning_from_model(model, "from-log", rule, driver_period(drv),
+                                        float(limits.current_a), {**(stats or {})})
+            else:
+                res = autotune(drv, method, rule, setpoint, **test_opts)
             res.test["device"] = drv.describe()
+            res = verify_gains(drv, res, setpoint, step_k=check_step, max_tries=check_tries,
+                               detune_factor=detune)
         res.test["module"] = module
         out.parent.mkdir(parents=True, exist_ok=True)
         res.save(out)
@@ -89,8 +122,18 @@ def tune(
             print_json({"out": str(out), **res.to_dict()})
         else:
             f = res.fopdt
+            ver = res.verification
+            assert ver is not None and ver.passing is not None  # verify_gains raises otherwise
+            m = ver.passing.metrics
+            src = f"sweep {from_log}" if from_log is not None else f"{method} test"
+            order = f"SOPDT T2={f.tau2_s:.3g} s, " if f.tau2_s > 0 else ""
             out_console.print(
-                f"{method} test on {driver} {module or ''}: FOPDT K={f.gain_k_per_a:.3g} K/A, "
-                f"T={f.tau_s:.3g} s, L={1e3 * f.delay_s:.3g} ms -> {rule}: Kp={res.kp:.4g} A/K, "
-                f"Ki={res.ki:.4g} A/(K·s), Kd={res.kd:.4g} A·s/K, b={res.setpoint_weight:g}, "
-                f"Tf={1e3 * res.derivative_tau_s:.3g} ms; wrote {out}")
+                f"{src} on {driver} {module or ''}: K={f.gain_k_per_a:.3g} K/A, "
+                f"T={f.tau_s:.3g} s, {order}L={1e3 * f.delay_s:.3g} ms -> {rule}: "
+                f"Kp={res.kp:.4g} A/K, Ki={res.ki:.4g} A/(K·s), Kd={res.kd:.4g} A·s/K, "
+                f"b={res.setpoint_weight:g}, Tf={1e3 * res.derivative_tau_s:.3g} ms")
+            out_console.print(
+                f"checked on {driver}: ±{check_step:g} K step settles in "
+                f"{m['settling_worst_s']:.2f} s, overshoot {m['overshoot_mk']:.1f} mK, "
+                f"p-p {m['tail_pp_mk']:.1f} mK (try {len(ver.tries)}, detune "
+                f"×{ver.passing.detune:.3g}); wrote {out}")

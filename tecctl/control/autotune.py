@@ -56,6 +56,10 @@ from tecctl.errors import ConfigError
 METHODS = ("relay", "step")
 RULES = ("amigo", "simc")
 DERIVATIVE_N = 10.0
+#: SIMC's default closed-loop time constant: the delay, but at least this many control periods
+#: (a sweep logged at 0.1 s cannot resolve a TEC's 5-40 ms delay; 1 period is the noise-hungry
+#: limit, measured ~10 mK p-p on butterfly against ~6 mK at 2)
+SIMC_MIN_TAU_C_PERIODS = 2.0
 
 
 def driver_period(driver: object, default: float = 0.01) -> float:
@@ -71,7 +75,7 @@ def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01,
                 tau_c_s: float | None = None) -> tuple[float, float, float, float, float]:
     """(Kp, Ki, Kd, b, Tf) from a FOPDT (or SOPDT, ``model.tau2_s`` > 0) by ``rule`` (see the
     module docstring). ``tau_c_s``: SIMC's closed-loop time constant (default: the delay, the
-    rule's tight setting; never below one period)."""
+    rule's tight setting, at least ``SIMC_MIN_TAU_C_PERIODS`` periods)."""
     k, t, lag = model.gain_k_per_a, model.tau_s, max(model.delay_s, dt)
     t2 = max(model.tau2_s, 0.0)
     if not (k > 0 and t > 0):
@@ -82,7 +86,7 @@ def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01,
         td = 0.5 * lag * t / (0.3 * lag + t)
         b = 0.0 if lag / (lag + t) <= 0.5 else 1.0
     elif rule == "simc":
-        tc = max(lag if tau_c_s is None else tau_c_s, dt)
+        tc = simc_tau_c(model, dt, tau_c_s)
         kc = t / (k * (tc + lag))
         tauc_i = min(t, 4.0 * (tc + lag))
         # SOPDT: the series PID's derivative cancels the second lag, τ_D = T2; as the parallel
@@ -90,11 +94,21 @@ def tuning_rule(model: Fopdt, rule: str = "amigo", dt: float = 0.01,
         kp = kc * (1.0 + t2 / tauc_i)
         ti = tauc_i + t2
         td = tauc_i * t2 / (tauc_i + t2)
-        b = 1.0
+        # the setpoint through the prefilter 1/(Ti s + 1) (b = 0): the PI zero at 1/Ti, far
+        # faster than a TEC's slow hidden nodes, otherwise overshoots a setpoint step by 10-25 %
+        b = 0.0
     else:
         raise ConfigError(f"unknown tuning rule {rule!r}; choose one of {', '.join(RULES)}")
     tf = max(td / DERIVATIVE_N, dt)
     return kp, kp / ti, kp * td, b, tf
+
+
+def simc_tau_c(model: Fopdt, dt: float, tau_c_s: float | None = None) -> float:
+    """SIMC's τ_c: ``tau_c_s`` if given (at least one period), else the delay, at least
+    ``SIMC_MIN_TAU_C_PERIODS`` periods."""
+    if tau_c_s is not None:
+        return max(tau_c_s, dt)
+    return max(model.delay_s, SIMC_MIN_TAU_C_PERIODS * dt)
 
 
 def tuning_from_model(model: Fopdt, method: str, rule: str, dt: float, limit_a: float,
@@ -107,7 +121,7 @@ def tuning_from_model(model: Fopdt, method: str, rule: str, dt: float, limit_a: 
     tt = math.sqrt(ti * td) if td > 0 else ti
     test = {**test, "period_dt_s": dt}
     if rule == "simc":
-        test["tau_c_s"] = max(max(model.delay_s, dt) if tau_c_s is None else tau_c_s, dt)
+        test["tau_c_s"] = simc_tau_c(model, dt, tau_c_s)
     return TuneResult(method, rule, kp, ki, kd, b, tf, tt, model, test, limit_a=limit_a)
 
 
