@@ -27,8 +27,13 @@ Rules (from the FOPDT K, T, L):
 ``amigo`` (default; Åström & Hägglund, *Advanced PID control*, 2006, §7.6, PID)
     Kp = (0.2 + 0.45 T/L)/K, Ti = L (0.4 L + 0.8 T)/(L + 0.1 T), Td = 0.5 L T/(0.3 L + T);
     setpoint weight b = 0 for τ = L/(L+T) ≤ 0.5, else 1.
-``simc`` (Skogestad 2003, PI, tight τ_c = L)
-    Kp = T/(K (τ_c + L)), Ti = min(T, 4 (τ_c + L)); b = 1.
+``simc`` (Skogestad 2003; τ_c = L, at least ``SIMC_MIN_TAU_C_PERIODS`` periods)
+    Kc = T/(K (τ_c + L)), τ_I = min(T, 4 (τ_c + L)): a PI on a FOPDT; on a SOPDT (second lag
+    T2, :mod:`tecctl.control.fromlog`) the series PID with τ_D = T2, run in parallel form;
+    b = 0 (the prefilter below).
+
+The gains are checked in closed loop on the same driver, and detuned until they pass, by
+:mod:`tecctl.control.verify`.
 
 Either way the controller is :class:`~tecctl.control.pid.PID` with back-calculation anti-windup
 (Tt = √(Ti·Td), or Ti for PI), a first-order derivative filter Tf = Td/N (N = 10, at least one
