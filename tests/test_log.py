@@ -92,9 +92,10 @@ def test_writer_refuses_a_non_empty_directory(tmp_path: Path) -> None:
     (out / "notes.txt").write_text("keep me")
     with pytest.raises(ConfigError, match="not empty"):
         LogWriter(out, dict(META), with_truth=False)
-    write_log(out, force=True)
-    assert load_log(out).n_samples == 35
-    assert (out / "notes.txt").exists()
+    # --force replaces only what tecctl wrote (issue 15): a stranger's file is never deleted
+    with pytest.raises(ConfigError, match="tecctl did not write"):
+        LogWriter(out, dict(META), with_truth=False, force=True)
+    assert (out / "notes.txt").read_text() == "keep me"
 
 
 def test_writer_force_replaces_an_old_log(tmp_path: Path) -> None:

@@ -1,13 +1,25 @@
-"""What every command shares: consoles, the error edge, and driver options."""
+"""What every command shares: consoles, the error edge, and driver options.
+
+Exit codes (the error edge, :func:`error_edge`): 0 success; 1 a run that failed; 2 bad input (a
+:class:`~tecctl.errors.ConfigError`, a bad log, the record); 3 a driver or board fault; 4 a safety
+limit tripped; 130 interrupted (Ctrl-C, SIGINT); 143 terminated (SIGTERM); 129 hung up (SIGHUP).
+Every one of them leaves the TEC output disabled: SIGTERM and SIGHUP are raised in the main
+thread as :class:`Terminated`, a :class:`KeyboardInterrupt`, so they unwind through exactly the
+code Ctrl-C does (the driver's ``__exit__`` turns the output off, the log is closed with the
+reason). A second signal while that cleanup runs is noted, not raised, so it cannot cut it short.
+"""
 
 from __future__ import annotations
 
 import inspect
 import json
 import math
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from types import FrameType
 from typing import Annotated, Any
 
 import typer
@@ -25,8 +37,21 @@ DriverOpt = Annotated[str, typer.Option("--driver", "-d", help="Driver name (see
 PresetOpt = Annotated[str, typer.Option(help="Simulated plant preset: paper, butterfly (three-node) "
                                         f"or a foreign family: {', '.join(FAMILIES)}.",
                                         envvar="TECCTL_PRESET")]
+
+
+def _serial_option(value: str | None) -> str | None:
+    """``--module``: a serial is an identifier, never a path (:mod:`tecctl.serials`)."""
+    from tecctl.serials import serial_problem
+
+    if value is not None and (why := serial_problem(value)) is not None:
+        err_console.print(f"[bold red]error:[/] --module: {why}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2)
+    return value
+
+
 ModuleOpt = Annotated[str | None, typer.Option(
-    "--module", "-m", help="Module serial number; on sim it seeds a reproducible ±10 % spread.")]
+    "--module", "-m", help="Module serial number (A-Z a-z 0-9 . _ -, up to 64); on sim it seeds "
+                           "a reproducible ±10 % spread.", callback=_serial_option)]
 PortOpt = Annotated[str | None, typer.Option(
     help="Serial port or pyserial URL (/dev/ttyUSB0, socket://host:port, loop://).",
     envvar="TECCTL_PORT")]
@@ -47,17 +72,81 @@ StationOpt = Annotated[str | None, typer.Option(
 LotOpt = Annotated[str | None, typer.Option(help="Production lot recorded with the run.")]
 
 
+INTERRUPT_EXIT = 130  # 128 + SIGINT
+SIGNAL_EXITS = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}  # 128 + signal
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised like Ctrl-C so every cleanup path for it runs."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def reason(self) -> str:
+        return f"terminated ({signal.Signals(self.signum).name})"
+
+    @property
+    def exit_code(self) -> int:
+        return SIGNAL_EXITS.get(signal.Signals(self.signum), 128 + self.signum)
+
+
+def stop_reason(exc: BaseException) -> str:
+    """What a log's ``end_reason`` says for an interrupt: Ctrl-C or the signal's name."""
+    return exc.reason if isinstance(exc, Terminated) else "interrupted (Ctrl-C)"
+
+
 @contextmanager
-def error_edge() -> Iterator[None]:
-    """Turn domain errors into one line on stderr and a non-zero exit (never a traceback)."""
+def stop_signals() -> Iterator[None]:
+    """While inside: SIGINT raises :class:`KeyboardInterrupt`, SIGTERM / SIGHUP raise
+    :class:`Terminated` — once; a later one (during the cleanup the first started) is only
+    reported. Previous handlers come back on exit. Outside the main thread (where Python
+    delivers signals) it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired: list[int] = []
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        if fired:
+            err_console.print(f"[yellow]{signal.Signals(signum).name} again: already stopping, "
+                              "disabling the output[/]")
+            return
+        fired.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+    saved = {}
+    for sig in SIGNAL_EXITS:
+        try:
+            saved[sig] = signal.signal(sig, handler)
+        except (ValueError, OSError):  # pragma: no cover - not the main interpreter
+            pass
     try:
         yield
+    finally:
+        for sig, old in saved.items():
+            signal.signal(sig, old)
+
+
+@contextmanager
+def error_edge() -> Iterator[None]:
+    """Turn domain errors into one line on stderr and a non-zero exit (never a traceback);
+    Ctrl-C, SIGTERM and SIGHUP into their exit codes (see the module docstring)."""
+    try:
+        with stop_signals():
+            yield
     except TecctlError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
         raise typer.Exit(exc.exit_code) from None
+    except Terminated as exc:
+        err_console.print(f"[bold yellow]{exc.reason}[/]: output disabled")
+        raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         err_console.print("[bold yellow]interrupted[/]: output disabled")
-        raise typer.Exit(130) from None
+        raise typer.Exit(INTERRUPT_EXIT) from None
 
 
 def driver_options(cls: type[Any], given: dict[str, Any]) -> dict[str, Any]:

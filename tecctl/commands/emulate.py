@@ -14,6 +14,7 @@ from tecctl.commands.common import (
     InterfaceOpt,
     ModuleOpt,
     PresetOpt,
+    Terminated,
     err_console,
     error_edge,
 )
@@ -80,10 +81,21 @@ def emulate(
                     err_console.print("[yellow]link closed (disconnect fault); stopping[/]")
                     break
                 stop.wait(0.05)
+        except Terminated:
+            raise  # SIGTERM / SIGHUP: its own exit code (143 / 129) from the error edge
         except KeyboardInterrupt:
-            pass
+            pass  # Ctrl-C is how an interactive emulator is meant to stop
         finally:
-            server["stop"]()
+            shut_down(server)
+
+
+def shut_down(server: dict[str, Any]) -> None:
+    """A clean stop: the emulated output off first (as a board's power-down would), then the
+    link closed."""
+    try:
+        server["plant"].set_output(False)
+    finally:
+        server["stop"]()
 
 
 def make_emulator(board: str, *, tcp: int | None = None, pty: bool = False,

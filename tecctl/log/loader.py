@@ -14,6 +14,7 @@ import numpy as np
 
 from tecctl.errors import LogError
 from tecctl.log.writer import BASE_COLUMNS, LOG_FORMAT, TRUTH_COLUMNS
+from tecctl.serials import serial_problem
 
 
 @dataclass
@@ -68,15 +69,27 @@ def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
     if not (math.isfinite(period) and period > 0):
         raise LogError(f"{meta_path}: sample_period_s must be a positive number of seconds, "
                        f"got {period}")
-    with csv_path.open() as f:
-        header = f.readline().strip().split(",")
+    module = meta.get("module")
+    if module is not None and (why := serial_problem(module)) is not None:
+        raise LogError(f"{meta_path}: module {why}")
+    try:
+        text = csv_path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LogError(f"{csv_path}: unreadable ({exc})") from None
+    lines = text.split("\n")
+    header = lines[0].strip().split(",")
     missing = [c for c in BASE_COLUMNS if c not in header]
     if missing:
         raise LogError(f"{csv_path}: missing columns {', '.join(missing)}")
+    rows = lines[1:]
+    if rows and rows[-1] == "":
+        rows.pop()  # the newline after the last row
+    elif rows and not meta.get("complete", False):
+        rows.pop()  # a writer killed mid-row left it torn: the row was never whole
     try:
         with warnings.catch_warnings():  # an empty file is reported below, not as a numpy warning
             warnings.simplefilter("ignore", UserWarning)
-            raw = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
+            raw = np.loadtxt(rows, delimiter=",", ndmin=2)
     except ValueError as exc:
         raise LogError(f"{csv_path}: malformed row ({exc})") from None
     if raw.size == 0:
@@ -101,4 +114,25 @@ def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
         row = int(np.flatnonzero(same_run & (np.abs(np.diff(t) - period) > 0.25 * period))[0]) + 3
         raise LogError(f"{csv_path}: sample period {float(np.diff(t)[row - 3]):.4g} s at row {row} "
                        f"does not match the declared {period:g} s")
+    if not meta.get("complete", False):
+        _recover_counts(meta, data, p)
     return SweepLog(path=p, meta=meta, data=data)
+
+
+def _recover_counts(meta: dict[str, Any], data: dict[str, np.ndarray], p: Path) -> None:
+    """An incomplete log's ``meta.json`` counts only what was synced at a run boundary: after
+    SIGKILL it may say 0 samples over rows that are on disk. The rows are the truth: the counts
+    (total and per run) are taken from them, and a log never closed says so in ``end_reason``
+    (its ``n_samples_in_meta`` keeps what meta.json said)."""
+    n = len(data["t_s"])
+    run = data["run"].astype(int)
+    if meta.get("n_samples") != n:
+        meta["n_samples_in_meta"] = meta.get("n_samples")
+        meta["n_samples"] = n
+    for entry in meta.get("runs") or []:
+        if isinstance(entry, dict) and isinstance(entry.get("run"), int):
+            entry["n_samples"] = int(np.count_nonzero(run == entry["run"]))
+    if meta.get("end_reason", "in progress") == "in progress" and "finished" not in meta:
+        meta["end_reason"] = (f"not closed: the writing process was killed or crashed (or is "
+                              f"still running); {n} samples recovered from {p / 'samples.csv'}")
+        meta["not_closed"] = True

@@ -2,16 +2,27 @@
 
 from __future__ import annotations
 
-import json
 import os
+import shutil
 import time
+from collections.abc import Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TextIO
 
 from tecctl import __version__
 from tecctl.driver import Sample
+from tecctl.durable import (
+    atomic_write_json,
+    check_output,
+    fsync_dir,
+    output_lock,
+    staging_path,
+    swap_in,
+    write_marker,
+)
 from tecctl.errors import ConfigError
+from tecctl.serials import validate_serial
 
 BASE_COLUMNS = ["run", "t_s", "tc_c", "i_set_a", "i_meas_a"]
 TRUTH_COLUMNS = ["sim_tc_c", "sim_tm_c", "sim_th_c", "sim_q_w", "sim_dtc_dt_ks"]
@@ -23,38 +34,53 @@ UNITS = {"run": "index", "t_s": "s since run start", "tc_c": "°C", "i_set_a": "
 LOG_FORMAT = "tecctl-log/1"
 
 
-def _atomic_write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    with tmp.open("w") as f:
-        json.dump(data, f, indent=2)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 class LogWriter:
     """Writes a log directory as samples arrive.
 
     Rows are flushed to the OS at least every ``flush_interval`` seconds of wall time (and at every
-    run boundary), so a killed process loses at most that much; Ctrl-C and exceptions lose nothing
-    because :meth:`close` runs in the caller's ``finally``.
+    run boundary), so a killed process loses at most that much (the loader recovers the sample
+    count from the rows, see :func:`tecctl.log.loader.load_log`); Ctrl-C, SIGTERM and exceptions
+    lose nothing because :meth:`close` runs in the caller's ``finally``.
+
+    The output goes through :func:`tecctl.durable.check_output` (never the working directory, an
+    input, or a directory holding files tecctl did not write) and is locked for the writer's
+    life (a second writer of it is refused at once). A new or empty directory is written in
+    place. With ``force`` over an existing log the new one is written to a hidden sibling and
+    swapped in only when it completes; an incomplete replacement is kept beside the old log, as
+    ``<name>.incomplete-<UTC time>``, and the old log stays as it was. :attr:`path` is where the
+    samples are (or ended up).
+
+    :param inputs: paths the run reads (e.g. a model); the output may not be or hold one.
     """
 
     def __init__(self, path: str | Path, meta: dict[str, Any], with_truth: bool,
                  force: bool = False, flush_interval: float = 0.2,
-                 extra_columns: list[str] | None = None) -> None:
-        self.path = Path(path)
-        if self.path.exists() and any(self.path.iterdir()) and not force:
-            raise ConfigError(f"output {self.path} exists and is not empty (use --force to overwrite)")
+                 extra_columns: list[str] | None = None,
+                 inputs: Iterable[str | Path] = ()) -> None:
+        self.target = Path(path)
+        if meta.get("module") is not None:
+            validate_serial(meta["module"], "module")
+        check_output(self.target, force=force, inputs=inputs)
+        replacing = self.target.is_dir() and any(self.target.iterdir())
+        self.path = staging_path(self.target) if replacing else self.target
+        self._staged = replacing
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
-            probe = self.path / ".write-test"
-            probe.write_text("")
-            probe.unlink()
+            self.target.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise ConfigError(f"cannot write to {self.path}: {exc.strerror or exc}") from None
-        for stale in ("samples.csv", "meta.json"):
-            (self.path / stale).unlink(missing_ok=True)
+            raise ConfigError(f"cannot write to {self.target}: {exc.strerror or exc}") from None
+        self._lock = output_lock(self.target)
+        self._lock.__enter__()
+        try:
+            if self._staged and self.path.exists():
+                shutil.rmtree(self.path)  # a stale staging dir of a dead process with our pid
+            self.path.mkdir(parents=True, exist_ok=True)
+            write_marker(self.path, "log")
+        except OSError as exc:
+            self._lock.__exit__(None, None, None)
+            raise ConfigError(f"cannot write to {self.target}: {exc.strerror or exc}") from None
+        except BaseException:
+            self._lock.__exit__(None, None, None)
+            raise
         self.extra_columns = list(extra_columns or [])
         self.columns = BASE_COLUMNS + (TRUTH_COLUMNS if with_truth else []) + self.extra_columns
         self.with_truth = with_truth
@@ -78,7 +104,7 @@ class LogWriter:
         self.n_samples = 0
         self._run_index = -1
         self._closed = False
-        _atomic_write_json(self.path / "meta.json", self.meta)
+        atomic_write_json(self.path / "meta.json", self.meta)
 
     def begin_run(self, info: dict[str, Any]) -> int:
         self._run_index += 1
@@ -110,22 +136,38 @@ class LogWriter:
         self._csv.flush()
         self._last_flush = time.monotonic()
         self.meta["n_samples"] = self.n_samples
-        _atomic_write_json(self.path / "meta.json", self.meta)
+        atomic_write_json(self.path / "meta.json", self.meta)
 
     def close(self, complete: bool, reason: str = "completed", extra: dict[str, Any] | None = None
               ) -> None:
+        """Finish the log: rows fsynced, ``meta.json`` written with ``complete`` and ``reason``,
+        a replacement swapped in (complete) or kept beside the old log (not), the lock released.
+        A second call does nothing."""
         if self._closed:
             return
         self._closed = True
-        self.meta["complete"] = complete
-        self.meta["end_reason"] = reason
-        self.meta["finished"] = datetime.now(UTC).isoformat(timespec="seconds")
-        if extra:
-            self.meta.update(extra)
         try:
-            self._csv.flush()
-            os.fsync(self._csv.fileno())
+            self.meta["complete"] = complete
+            self.meta["end_reason"] = reason
+            self.meta["finished"] = datetime.now(UTC).isoformat(timespec="seconds")
+            if extra:
+                self.meta.update(extra)
+            try:
+                self._csv.flush()
+                os.fsync(self._csv.fileno())
+            finally:
+                self._csv.close()
+            self.meta["n_samples"] = self.n_samples
+            atomic_write_json(self.path / "meta.json", self.meta)
+            if self._staged:
+                if complete:
+                    swap_in(self.path, self.target)
+                    self.path = self.target
+                else:
+                    kept = self.target.with_name(
+                        f"{self.target.name}.incomplete-{datetime.now(UTC):%Y%m%dT%H%M%S}")
+                    os.rename(self.path, kept)
+                    fsync_dir(kept.parent)
+                    self.path = kept
         finally:
-            self._csv.close()
-        self.meta["n_samples"] = self.n_samples
-        _atomic_write_json(self.path / "meta.json", self.meta)
+            self._lock.__exit__(None, None, None)
