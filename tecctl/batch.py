@@ -22,6 +22,7 @@ import socket
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -29,7 +30,7 @@ from typing import Any
 from tecctl.batch_executors import DIED, run_dask, run_pool
 from tecctl.errors import ConfigError, TecctlError
 from tecctl.fitting import FitOptions, fit_module, refuse_nonempty_out
-from tecctl.record_policy import precheck_fit, record_fit, serial_of
+from tecctl.record_policy import module_lock, precheck_fit, record_fit, serial_of
 
 __all__ = ["DIED", "FitOptions", "FitTask", "ModuleResult", "fit_one", "run_batch"]
 
@@ -114,6 +115,7 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
         raise ConfigError("--workers must be at least 1")
     results: list[ModuleResult] = []
     db = open_db(db_path)  # None: recording off
+    locks = ExitStack()  # one fit per module at a time, held until every record is written
     try:
         tasks: list[FitTask] = []
         seen: dict[str, str] = {}
@@ -132,6 +134,8 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
                     raise ConfigError(f"module {serial} appears twice in this batch ({seen[serial]} "
                                       f"and {log}); fit one of them")
                 seen[serial] = str(log)
+                if db is not None:
+                    locks.enter_context(module_lock(db, serial))
                 h = precheck_fit(db, log, serial, force) if db is not None else sweep_sha256(log)
                 out = Path(out_root) / serial
                 refuse_nonempty_out(out, force)
@@ -170,6 +174,7 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
                                  "elapsed_s": r.elapsed_s}})
             done(r)
     finally:
+        locks.close()
         if db is not None:
             db.close()
     return results

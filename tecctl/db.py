@@ -11,6 +11,10 @@ SQLite still answers SQLITE_BUSY / "database is locked". Several stations or pro
 same file therefore serialise; none corrupts it or loses a record. (Use a local disk: SQLite's
 locking is not safe on most network file systems.)
 
+How long a writer waits: ``TECCTL_DB_TIMEOUT`` seconds in all (default :data:`BUSY_TIMEOUT_S`),
+however many retries that takes; then the command fails with one line (exit 2) — a run whose
+record cannot be written is not reported as a success.
+
 Schema: versioned migrations (:data:`MIGRATIONS`), each applied once in its own transaction and
 recorded in ``schema_version``. A database written by a newer tecctl (a version above
 :data:`SCHEMA_VERSION`) is refused with a clear error, never used.
@@ -37,6 +41,7 @@ from typing import Any, TypeVar
 from tecctl import __version__
 from tecctl.errors import ConfigError, DatabaseError
 from tecctl.jsonable import json_default
+from tecctl.serials import validate_serial
 
 DEFAULT_DB = "tecctl.db"
 KINDS = ("excite", "fit", "control")
@@ -94,6 +99,20 @@ def now_iso() -> str:
 def default_db_path(given: str | Path | None = None) -> Path:
     """``--db`` if given, else ``TECCTL_DB``, else ``./tecctl.db``."""
     return Path(given or os.environ.get("TECCTL_DB") or DEFAULT_DB)
+
+
+def default_timeout() -> float:
+    """``TECCTL_DB_TIMEOUT`` (seconds a write may wait for the lock), else :data:`BUSY_TIMEOUT_S`."""
+    raw = os.environ.get("TECCTL_DB_TIMEOUT")
+    if not raw:
+        return BUSY_TIMEOUT_S
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1.0
+    if not (value >= 0 and value < 1e6):
+        raise ConfigError(f"TECCTL_DB_TIMEOUT={raw!r}: give a number of seconds >= 0")
+    return value
 
 
 def default_station(given: str | None = None) -> str:
@@ -155,10 +174,13 @@ def _busy(exc: sqlite3.OperationalError) -> bool:
 class CalibrationDB:
     """A connection to the calibration record. Use as a context manager (closes it)."""
 
-    def __init__(self, path: str | Path | None = None, timeout_s: float = BUSY_TIMEOUT_S,
+    def __init__(self, path: str | Path | None = None, timeout_s: float | None = None,
                  retries: int = RETRIES) -> None:
         self.path = default_db_path(path)
         self.retries = retries
+        timeout_s = default_timeout() if timeout_s is None else timeout_s
+        self.timeout_s = timeout_s
+        self._shortened = False
         if self.path.exists() and not self.path.is_file():
             raise DatabaseError(f"database {self.path} is not a file")
         try:
@@ -192,18 +214,35 @@ class CalibrationDB:
         self.close()
 
     def _retry(self, fn: Callable[[], T]) -> T:
+        """``fn()``, retried with jittered back-off while the file is busy, for at most
+        :attr:`timeout_s` in all (SQLite's own busy wait included)."""
         delay = 0.02
+        deadline = time.monotonic() + self.timeout_s
+        try:
+            return self._retry_until(fn, deadline, delay)
+        finally:
+            if self._shortened:  # the next call waits its full timeout again
+                self._shortened = False
+                self.conn.execute(f"PRAGMA busy_timeout = {int(self.timeout_s * 1000)}")
+
+    def _retry_until(self, fn: Callable[[], T], deadline: float, delay: float) -> T:
         for attempt in range(self.retries + 1):
             try:
                 return fn()
             except sqlite3.OperationalError as exc:
-                if not _busy(exc) or attempt == self.retries:
+                left = deadline - time.monotonic()
+                if not _busy(exc) or attempt == self.retries or left <= 0:
                     if _busy(exc):
-                        raise DatabaseError(f"database {self.path} stayed locked by another "
-                                            f"writer through {self.retries} retries") from None
+                        raise DatabaseError(
+                            f"database {self.path} stayed locked by another writer for "
+                            f"{self.timeout_s:g} s (TECCTL_DB_TIMEOUT); nothing was "
+                            "recorded") from None
                     raise
-                time.sleep(delay * (1 + random.random()))
+                time.sleep(min(left, delay * (1 + random.random())))
                 delay = min(delay * 2, 1.0)
+                self._shortened = True  # SQLite's own wait may not run past the deadline
+                self.conn.execute(f"PRAGMA busy_timeout = "
+                                  f"{max(1, int(1000 * (deadline - time.monotonic())))}")
         raise AssertionError("unreachable")  # pragma: no cover
 
     @contextmanager
@@ -277,6 +316,8 @@ class CalibrationDB:
         ``supersede`` (a ``--force`` refit), the module's earlier current fits point at it."""
         if kind not in KINDS:
             raise ValueError(f"kind {kind!r}")
+        if serial is not None:
+            validate_serial(serial, "record: module serial")
         finished = now_iso()
         station = default_station(station)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -148,11 +148,13 @@ def load_fit_inputs(log: str | Path, options: FitOptions) -> FitInputs:
                      log_sha256=h if h is not None else sweep_sha256(log))
 
 
-def refuse_nonempty_out(out: str | Path, force: bool) -> None:
-    """Refuse an existing non-empty output (file or directory) unless ``force``."""
-    p = Path(out)
-    if p.exists() and (not p.is_dir() or any(p.iterdir())) and not force:
-        raise ConfigError(f"output {p} exists and is not empty (use --force to overwrite)")
+def refuse_nonempty_out(out: str | Path, force: bool, inputs: Sequence[str | Path] = ()) -> None:
+    """Refuse an output :func:`tecctl.durable.check_output` refuses: a non-empty one without
+    ``force``; even with it the working directory (or an ancestor), one of ``inputs`` (or a
+    directory holding one), or a directory holding files tecctl did not write."""
+    from tecctl.durable import check_output
+
+    check_output(out, force=force, inputs=inputs)
 
 
 def fit_module(log: str | Path | FitInputs, out: str | Path, options: FitOptions,
@@ -164,15 +166,17 @@ def fit_module(log: str | Path | FitInputs, out: str | Path, options: FitOptions
 
     :param log: a sweep log directory, or the :class:`FitInputs` already loaded from one (the CLI
         loads first, so a bad sweep or budget is refused before its record checks).
-    :param out: the model directory; cleared and rewritten (the caller refuses a non-empty one
-        without ``--force``: :func:`refuse_nonempty_out`).
+    :param out: the model directory; built in a temporary sibling and swapped in once complete,
+        so a failed fit leaves an older one intact (the caller refuses a non-empty one without
+        ``--force``: :func:`refuse_nonempty_out`; this refuses the log itself, the working
+        directory, and a directory of files tecctl did not write).
     :param progress: ``progress(stage, fraction)`` (see the module docstring), or None.
     :param log_sha256: the sweep's hash as the caller checked it (its record's precheck); a sweep
         that differs by the time it is fitted is refused.
     :raises TecctlError: a bad sweep, budget or option; a sweep that changed under the fit.
     """
-    from tecctl.db import artifact_sha256, sweep_sha256
-    from tecctl.surrogate.artifact import prepare_out
+    from tecctl.db import artifact_sha256
+    from tecctl.durable import check_output, staged_dir
 
     def stage(name: str, fraction: float) -> None:
         if progress is not None:
@@ -184,7 +188,22 @@ def fit_module(log: str | Path | FitInputs, out: str | Path, options: FitOptions
         raise ConfigError(f"sweep {inputs.log} changed between its check and its fit")
     stage("load", 1.0)
     out = Path(out)
-    prepare_out(out, True)
+    check_output(out, force=True, inputs=[inputs.log])  # never the log, the cwd, or a stranger's
+    with staged_dir(out, "model") as new:  # swapped in complete, or the old one left intact
+        summary = _fit_into(inputs, new, options, stage)
+        summary.model_sha256 = artifact_sha256(new)  # relative names: the same once in place
+    summary.out = str(out)
+    for m in summary.models.values():  # where each model is once swapped in
+        m.path = str(out / Path(m.path).relative_to(new))
+    stage("done", 1.0)
+    return summary
+
+
+def _fit_into(inputs: FitInputs, out: Path, options: FitOptions, stage: FitProgress
+              ) -> FitSummary:
+    """:func:`fit_module`'s work, written into the (staging) directory ``out``."""
+    from tecctl.db import sweep_sha256
+
     warnings: list[str] = []
     greybox, gb_report = None, None
     if options.greybox:
@@ -210,8 +229,6 @@ def fit_module(log: str | Path | FitInputs, out: str | Path, options: FitOptions
         stage("accept", 1.0)
     if sweep_sha256(inputs.log) != inputs.log_sha256:
         raise ConfigError(f"sweep {inputs.log} changed while it was being fitted")
-    summary.model_sha256 = artifact_sha256(out)
-    stage("done", 1.0)
     return summary
 
 

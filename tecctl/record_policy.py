@@ -7,15 +7,19 @@ shared by single-module ``tecctl fit`` (:class:`SingleFitRecord`) and the batch 
 * After it: one ``fit`` run per module — metrics per surrogate and the grey-box model, the
   acceptance verdict, and (with ``--force``) the earlier record marked superseded
   (:func:`record_fit`). A failed fit is recorded too, with its error.
+* Throughout: one fit of a module at a time (:func:`module_lock`); a serial is checked by
+  :mod:`tecctl.serials` wherever it comes from (:func:`serial_of`).
 """
 
 from __future__ import annotations
 
 import json
+from contextlib import AbstractContextManager, ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from tecctl.errors import ConfigError
+from tecctl.serials import validate_serial
 
 if TYPE_CHECKING:
     from tecctl.db import CalibrationDB
@@ -32,7 +36,22 @@ def serial_of(log: str | Path) -> str:
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p / 'meta.json'}: unreadable ({exc})") from None
     serial = meta.get("module") if isinstance(meta, dict) else None
-    return str(serial) if serial else p.resolve().name
+    if serial is not None:  # a serial names files (OUT/<serial>): never a path
+        return validate_serial(serial, f"{p / 'meta.json'}: module")
+    return validate_serial(p.resolve().name, f"{p}: no module in meta.json, and the directory's "
+                                             "name")
+
+
+def module_lock(db: CalibrationDB, serial: str) -> AbstractContextManager[None]:
+    """An exclusive lock on fitting ``serial`` against the record ``db`` (a file in
+    ``.<db name>.locks/`` beside it): a second fit of the module, from any process on this
+    host, is refused at once with one line instead of racing the first to the record."""
+    from tecctl.durable import file_lock
+
+    serial = validate_serial(serial)
+    where = db.path.parent / f".{db.path.name}.locks" / f"{serial}.lock"
+    return file_lock(where, f"module {serial} is being fitted by another tecctl process; "
+                            "wait for it to finish")
 
 
 def precheck_fit(db: CalibrationDB, log: str | Path, serial: str | None, force: bool) -> str:
@@ -109,9 +128,12 @@ class SingleFitRecord:
         from tecctl.db import now_iso, open_db, sweep_sha256
 
         self.log, self.station, self.lot, self.force = log, station, lot, force
+        self._locks = ExitStack()
         self.db = open_db(db)
         try:
             self.serial = serial_of(log)
+            if self.db is not None:  # held from the checks to the record (close)
+                self._locks.enter_context(module_lock(self.db, self.serial))
             self.started = now_iso()
             self.log_sha256 = (precheck_fit(self.db, log, self.serial, force)
                                if self.db is not None else sweep_sha256(log))
@@ -123,6 +145,7 @@ class SingleFitRecord:
         if self.db is not None:
             self.db.close()
             self.db = None
+        self._locks.close()
 
     def finish(self, summary: FitSummary, budget: str) -> dict[str, Any] | None:
         """Record the fit (and close the database); the summary's ``record`` entry (None when

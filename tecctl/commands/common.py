@@ -118,17 +118,12 @@ def stop_signals() -> Iterator[None]:
             raise KeyboardInterrupt
         raise Terminated(signum)
 
-    saved = {}
-    for sig in SIGNAL_EXITS:
-        try:
-            saved[sig] = signal.signal(sig, handler)
-        except (ValueError, OSError):  # pragma: no cover - not the main interpreter
-            pass
+    saved = {sig: signal.signal(sig, handler) for sig in SIGNAL_EXITS}
     try:
         yield
     finally:
         for sig, old in saved.items():
-            signal.signal(sig, old)
+            signal.signal(sig, signal.SIG_DFL if old is None else old)  # None: set outside Python
 
 
 @contextmanager

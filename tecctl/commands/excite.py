@@ -32,8 +32,9 @@ from tecctl.commands.common import (
     make_limits,
     out_console,
     print_json,
+    stop_reason,
 )
-from tecctl.errors import LimitTrip, TecctlError
+from tecctl.errors import DatabaseError, LimitTrip, TecctlError
 
 
 def excite(
@@ -114,27 +115,34 @@ def excite(
         except TecctlError as exc:
             reason = f"{type(exc).__name__}: {exc}"
             raise
-        except KeyboardInterrupt:
-            reason = "interrupted (Ctrl-C)"
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (common.stop_signals)
+            reason = stop_reason(exc)
             raise
         except Exception as exc:
             reason = f"unexpected {type(exc).__name__}: {exc}"
             raise
         finally:
             writer.close(complete, reason, extra={"clamped_commands": drv.clamped_commands})
+            kept = writer.path  # OUT, or beside it when an incomplete run did not replace it
             _, why = try_record(record, "excite", serial=module, station=station, lot=lot,
                                 status="ok" if complete else "failed",
-                                error=None if complete else reason, log_path=out,
-                                log_sha256=sweep_sha256(out), metrics={"samples": writer.n_samples},
+                                error=None if complete else reason, log_path=kept,
+                                log_sha256=sweep_sha256(kept),
+                                metrics={"samples": writer.n_samples},
                                 details={"driver": driver, "profile": prof.name,
                                          "profile_seed": prof.seed, "preset": meta["preset"]})
             if record is not None:
                 record.close()
-            if why is not None:
-                err_console.print(f"[yellow]warning: sweep not recorded in the calibration "
-                                  f"record: {why}[/]")
             if not complete:
-                err_console.print(f"[yellow]{writer.n_samples} samples kept in {out} (marked incomplete)[/]")
+                if why is not None:  # the run's own error is the one line; this one is extra
+                    err_console.print(f"[yellow]warning: sweep not recorded in the calibration "
+                                      f"record: {why}[/]")
+                left = "" if kept == out else f"; {out} left as it was"
+                err_console.print(f"[yellow]{writer.n_samples} samples kept in {kept} "
+                                  f"(marked incomplete){left}[/]")
+        if why is not None:  # a sweep the record does not know is a lost record: fail
+            raise DatabaseError(f"sweep written to {out} but not recorded in the calibration "
+                                f"record: {why}")
         summary = {"path": str(out), "samples": res.samples, "runs": res.runs,
                    "duration_s": round(res.duration_s, 3), "driver": driver, "module": module,
                    "profile": prof.name, "complete": True}

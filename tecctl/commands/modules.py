@@ -76,8 +76,10 @@ def show(serial: Annotated[str, typer.Argument(help="Module serial number.")],
          db: DbOpt = None, json_out: JsonOpt = False) -> None:
     """Every recorded run of one module: sweeps, fits (verdicts, failed checks), control runs."""
     from tecctl.db import CalibrationDB
+    from tecctl.serials import validate_serial
 
     with error_edge(), CalibrationDB(db) as cdb:
+        validate_serial(serial)
         mod = cdb.module(serial)
         if mod is None:
             raise ConfigError(f"module {serial} is not in {cdb.path}")

@@ -23,28 +23,34 @@ def report(serial: Annotated[str, typer.Argument(help="Module serial number.")],
     """Write the module's calibration report: verdict and checks, sweep and model (with their
     hashes re-checked against the files now), metrics, and the plots the fit wrote."""
     from tecctl.db import CalibrationDB
+    from tecctl.durable import atomic_write_text
+    from tecctl.serials import inside, validate_serial
 
-    with error_edge(), CalibrationDB(db) as cdb:
+    with error_edge():
+        validate_serial(serial)  # the default file name is made of it: never a path
         dest = out or Path(f"{serial}-report.md")
-        if dest.suffix.lower() not in (".md", ".html", ".htm"):
-            raise ConfigError(f"--out {dest}: write a .md or .html report")
-        mod = cdb.module(serial)
-        if mod is None:
-            raise ConfigError(f"module {serial} is not in {cdb.path}")
-        runs = cdb.runs(serial)
-        fit = cdb.current_fit(serial)
-        if fit is None:
-            raise ConfigError(f"module {serial} has no recorded fit (fit it with `tecctl fit`)")
-        sections = build_sections(mod, fit, runs, cdb.path)
-        try:
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            text = (to_html(sections, serial) if dest.suffix.lower() != ".md"
-                    else to_markdown(sections, dest))
-            dest.write_text(text)
-        except OSError as exc:
-            raise ConfigError(f"cannot write {dest}: {exc.strerror or exc}") from None
-        out_console.print(f"wrote the calibration report of {serial} ({fit['verdict'] or 'no'} "
-                          f"verdict) to {dest}")
+        if out is None:
+            inside(Path.cwd(), dest.name)
+        with CalibrationDB(db) as cdb:
+            if dest.suffix.lower() not in (".md", ".html", ".htm"):
+                raise ConfigError(f"--out {dest}: write a .md or .html report")
+            mod = cdb.module(serial)
+            if mod is None:
+                raise ConfigError(f"module {serial} is not in {cdb.path}")
+            runs = cdb.runs(serial)
+            fit = cdb.current_fit(serial)
+            if fit is None:
+                raise ConfigError(f"module {serial} has no recorded fit (fit it with `tecctl fit`)")
+            sections = build_sections(mod, fit, runs, cdb.path)
+            try:
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                text = (to_html(sections, serial) if dest.suffix.lower() != ".md"
+                        else to_markdown(sections, dest))
+                atomic_write_text(dest, text)  # temp file, fsync, rename: never a torn report
+            except OSError as exc:
+                raise ConfigError(f"cannot write {dest}: {exc.strerror or exc}") from None
+            out_console.print(f"wrote the calibration report of {serial} ({fit['verdict'] or 'no'} "
+                              f"verdict) to {dest}")
 
 
 def _f(v: Any, fmt: str = ".4f") -> str:
