@@ -138,7 +138,7 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
                     locks.enter_context(module_lock(db, serial))
                 h = precheck_fit(db, log, serial, force) if db is not None else sweep_sha256(log)
                 out = Path(out_root) / serial
-                refuse_nonempty_out(out, force)
+                refuse_nonempty_out(out, force, inputs=logs)
             except TecctlError as exc:
                 refused.append(ModuleResult(serial=serial, log=str(log), out=None, ok=False,
                                             error=str(exc)))

@@ -107,7 +107,7 @@ def fit(
         options = replace(options, accept=spec.to_dict() if spec is not None else None)
         record = SingleFitRecord(log, db, station, lot, force)  # refit / changed sweep
         try:
-            refuse_nonempty_out(out, force)
+            refuse_nonempty_out(out, force, inputs=[log])  # never the log, cwd, or a stranger's
             with _stage_bar(json_out) as progress:
                 summary = fit_module(inputs, out, options, progress,
                                      log_sha256=record.log_sha256)
