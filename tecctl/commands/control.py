@@ -34,6 +34,7 @@ from tecctl.commands.common import (
     make_limits,
     out_console,
     print_json,
+    stop_reason,
 )
 from tecctl.errors import ConfigError, LimitTrip, TecctlError
 
@@ -179,8 +180,8 @@ def control(
             except TecctlError as exc:
                 reason = f"{type(exc).__name__}: {exc}"
                 raise
-            except KeyboardInterrupt:
-                reason = "interrupted (Ctrl-C)"
+            except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (issue 15)
+                reason = stop_reason(exc)
                 raise
             except Exception as exc:  # a bug: keeps its traceback, but the log says what ended it
                 reason = f"unexpected {type(exc).__name__}: {exc}"
