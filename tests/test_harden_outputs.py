@@ -140,6 +140,7 @@ def test_report_refuses_a_path_as_serial(tmp_path: Path, monkeypatch: pytest.Mon
     text = one_error(run("report", "../../x", "--db", str(work / "c.db")))
     assert "not a serial" in text and tree(tmp_path) == {}
     one_error(run("modules", "show", "../x", "--db", str(work / "c.db")))
+    assert tree(tmp_path) == {}  # refused before the record was opened (or created)
 
 
 # ---------------------------------------------------------------------------------- fit --force

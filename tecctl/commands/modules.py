@@ -78,43 +78,49 @@ def show(serial: Annotated[str, typer.Argument(help="Module serial number.")],
     from tecctl.db import CalibrationDB
     from tecctl.serials import validate_serial
 
-    with error_edge(), CalibrationDB(db) as cdb:
-        validate_serial(serial)
-        mod = cdb.module(serial)
-        if mod is None:
-            raise ConfigError(f"module {serial} is not in {cdb.path}")
-        runs = cdb.runs(serial)
-        if json_out:
-            print_json({"module": mod, "runs": runs})
-            return
-        out_console.print(f"[bold]{serial}[/]  lot {mod['lot'] or '—'}  first seen "
-                          f"{mod['first_seen'][:19]}  last {mod['last_seen'][:19]}  ({cdb.path})")
-        for r in runs:
-            verdict = f"  verdict {r['verdict']}" if r["verdict"] else ""
-            if r["verdict"] == "fail":
-                verdict += " (" + ", ".join((r["acceptance"] or {}).get("failed", [])) + ")"
-            sup = f"  (superseded by run {r['superseded_by']})" if r.get("superseded_by") else ""
-            status = r["status"] + (f": {r['error']}" if r["error"] else "")
-            out_console.print(f"run {r['id']:<4} {r['kind']:<7} {r['finished_at'][:19]}  "
-                              f"{r['station']}  {status}{verdict}{sup}", highlight=False,
-                              markup=False, soft_wrap=True)
-            lines = []
-            if r["log_path"]:
-                lines.append(f"sweep {r['log_path']}  sha256 {(r['log_sha256'] or '')[:16]}")
-            if r["model_path"]:
-                lines.append(f"model {r['model_path']}  sha256 {(r['model_sha256'] or '')[:16]}")
-            if r["kind"] == "fit" and r["status"] == "ok":
-                fig = fit_figures(r)
-                what = (f"budget {r['budget']}  R² "
-                        + " ".join(f"{v} {_f(x)}" for v, x in fig.get("r2", {}).items()))
-                if fig.get("greybox_rmse_mk") is not None:
-                    what += f"  grey-box {_f(fig['greybox_rmse_mk'], '.2f')} mK"
-                if fig.get("settling_s") is not None:
-                    what += f"  step settling {_f(fig['settling_s'], '.2f')} s"
-                lines.append(what)
-            elif r["kind"] == "control":
-                lines.append(", ".join(f"{k} settling {_f(v.get('settling_s'), '.2f')} s"
-                                       for k, v in r["metrics"].items() if isinstance(v, dict)))
-            for ln in lines:
-                out_console.print(f"           {ln}", highlight=False, markup=False,
-                                  soft_wrap=True)
+    with error_edge():
+        validate_serial(serial)  # before the record is opened (or created)
+        with CalibrationDB(db) as cdb:
+            _show(cdb, serial, json_out)
+
+
+def _show(cdb: Any, serial: str, json_out: bool) -> None:
+    """The body of ``modules show`` over an open record ``cdb``."""
+    mod = cdb.module(serial)
+    if mod is None:
+        raise ConfigError(f"module {serial} is not in {cdb.path}")
+    runs = cdb.runs(serial)
+    if json_out:
+        print_json({"module": mod, "runs": runs})
+        return
+    out_console.print(f"[bold]{serial}[/]  lot {mod['lot'] or '—'}  first seen "
+                      f"{mod['first_seen'][:19]}  last {mod['last_seen'][:19]}  ({cdb.path})")
+    for r in runs:
+        verdict = f"  verdict {r['verdict']}" if r["verdict"] else ""
+        if r["verdict"] == "fail":
+            verdict += " (" + ", ".join((r["acceptance"] or {}).get("failed", [])) + ")"
+        sup = f"  (superseded by run {r['superseded_by']})" if r.get("superseded_by") else ""
+        status = r["status"] + (f": {r['error']}" if r["error"] else "")
+        out_console.print(f"run {r['id']:<4} {r['kind']:<7} {r['finished_at'][:19]}  "
+                          f"{r['station']}  {status}{verdict}{sup}", highlight=False,
+                          markup=False, soft_wrap=True)
+        lines = []
+        if r["log_path"]:
+            lines.append(f"sweep {r['log_path']}  sha256 {(r['log_sha256'] or '')[:16]}")
+        if r["model_path"]:
+            lines.append(f"model {r['model_path']}  sha256 {(r['model_sha256'] or '')[:16]}")
+        if r["kind"] == "fit" and r["status"] == "ok":
+            fig = fit_figures(r)
+            what = (f"budget {r['budget']}  R² "
+                    + " ".join(f"{v} {_f(x)}" for v, x in fig.get("r2", {}).items()))
+            if fig.get("greybox_rmse_mk") is not None:
+                what += f"  grey-box {_f(fig['greybox_rmse_mk'], '.2f')} mK"
+            if fig.get("settling_s") is not None:
+                what += f"  step settling {_f(fig['settling_s'], '.2f')} s"
+            lines.append(what)
+        elif r["kind"] == "control":
+            lines.append(", ".join(f"{k} settling {_f(v.get('settling_s'), '.2f')} s"
+                                   for k, v in r["metrics"].items() if isinstance(v, dict)))
+        for ln in lines:
+            out_console.print(f"           {ln}", highlight=False, markup=False,
+                              soft_wrap=True)
