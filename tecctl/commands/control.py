@@ -34,6 +34,7 @@ from tecctl.commands.common import (
     make_limits,
     out_console,
     print_json,
+    stop_reason,
 )
 from tecctl.errors import ConfigError, LimitTrip, TecctlError
 
@@ -255,8 +256,8 @@ def _run_row(name: str, resources: Any, build_controller: Any, make_driver: Any,
     except TecctlError as exc:
         reason = f"{type(exc).__name__}: {exc}"
         raise
-    except KeyboardInterrupt:
-        reason = "interrupted (Ctrl-C)"
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (tecctl.commands.common)
+        reason = stop_reason(exc)
         raise
     except Exception as exc:  # a bug: keeps its traceback, but the log says what ended it
         reason = f"unexpected {type(exc).__name__}: {exc}"
