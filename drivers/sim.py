@@ -26,6 +26,8 @@ class SimDriver(Driver):
     :param seed: seeds the sensor noise (combined with the module serial).
     :param realtime: follow wall time instead of running as fast as possible.
     :param dt: integration period (s); reads are quantised to it.
+    :param defect: a deliberately broken module (:mod:`tecctl.plant.defects`: weak-sink,
+        sensor-offset, high-r, weak-bond); None: healthy.
     """
 
     name: ClassVar[str] = "sim"
@@ -35,12 +37,13 @@ class SimDriver(Driver):
     def __init__(self, *, preset: str | PlantParams = "paper", module: str | None = None,
                  seed: int = 0, realtime: bool = False, dt: float = 0.01, spread: float = 0.10,
                  noise_k: float | None = None, limits: Limits | None = None, timeout: float = 1.0,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, defect: str | None = None) -> None:
         if clock is None:
             clock = MonotonicClock() if realtime else VirtualClock()
         super().__init__(limits=limits, timeout=timeout, clock=clock)
         self.sim = build_module(preset, module, spread=spread, dt=dt, noise_k=noise_k, seed=seed,
-                                t0=self.clock.now())
+                                t0=self.clock.now(), defect=defect)
+        self.defect = defect
         self.params = self.sim.params
         self.plant = self.sim.plant
         self.noise_k = self.sim.noise_k
@@ -77,8 +80,9 @@ class SimDriver(Driver):
         i = self.applied_current()
         tc_meas = self.sim.measure_tc()
         truth = self.sim.truth(i)
-        return Sample(t=self.sim.t_plant, tc=tc_meas, current=i, extra={"t_sink": truth["th"]},
-                      truth=truth)
+        # the sink sensor and the voltage readback a board reports (both without noise)
+        extra = {"t_sink": truth["th"], "voltage": self.sim.voltage(i)}
+        return Sample(t=self.sim.t_plant, tc=tc_meas, current=i, extra=extra, truth=truth)
 
     def start_run(self, initial_tc: float | None = None) -> None:
         """Start a run at rest at ``initial_tc``: the steady state that the holding current keeps
@@ -113,5 +117,5 @@ class SimDriver(Driver):
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "preset": self.preset, "module": self.module,
-                "plant": self.sim.describe(), "integration_dt": self.plant.dt,
+                "defect": self.defect, "plant": self.sim.describe(), "integration_dt": self.plant.dt,
                 "noise_k": self.noise_k}

@@ -11,6 +11,10 @@ from tecctl.profiles import Profile
 
 ProgressFn = Callable[[int, Sample, float], None]
 
+#: log column -> the :attr:`Sample.extra` key it records: the sink sensor and the TEC voltage
+#: readback, where the driver reports them (NaN where not); acceptance's physical checks read them
+SENSOR_COLUMNS: dict[str, str] = {"t_sink_c": "t_sink", "v_meas_v": "voltage"}
+
 
 @dataclass
 class SweepResult:
@@ -43,7 +47,9 @@ def run_sweep(driver: Driver, profile: Profile, writer: LogWriter,
             # the scheduled instant, as the control loop logs: on a board the read completes
             # a jittered (or, after a retried reply, a timeout-late) moment after it, and the
             # log's fixed-period check (and the fit's uniform decimation) need the schedule
-            writer.write(k * period, sample, i_set)
+            writer.write(k * period, sample, i_set,
+                         extra={c: sample.extra[key] for c, key in SENSOR_COLUMNS.items()
+                                if key in sample.extra})
             total += 1
             if progress is not None and total % progress_every == 0:
                 progress(total, sample, i_set)

@@ -136,6 +136,7 @@ class PlantBoard:
 
     :param preset: plant preset (``paper``, ``butterfly`` or a foreign family).
     :param module: module serial (seeds the ±10 % parameter spread), None for the nominal plant.
+    :param defect: a deliberately broken module (:mod:`tecctl.plant.defects`), None: healthy.
     :param clock: the board's time; the plant is integrated up to ``clock.now()``.
     :param watchdog_s: turn the output off when the host sends nothing for this long while the
         output is on (0 disables it). Protects the laser when the host process dies.
@@ -144,11 +145,11 @@ class PlantBoard:
 
     def __init__(self, preset: str = "paper", module: str | None = None, seed: int = 0,
                  clock: Clock | None = None, watchdog_s: float = 1.0, hw_limit_a: float = 4.0,
-                 noise: bool = True, dt: float = 0.01) -> None:
-        self.preset, self.module = preset, module
+                 noise: bool = True, dt: float = 0.01, defect: str | None = None) -> None:
+        self.preset, self.module, self.defect = preset, module, defect
         self.clock: Clock = clock or MonotonicClock()
         self.sim = build_module(preset, module, dt=dt, noise_k=None if noise else 0.0, seed=seed,
-                                t0=self.clock.now())
+                                t0=self.clock.now(), defect=defect)
         self.params = self.sim.params
         self.plant = self.sim.plant
         self.noise_k = self.sim.noise_k

@@ -32,6 +32,9 @@ def emulate(
                    ] = False,
     host: Annotated[str, typer.Option(help="Address to listen on with --tcp.")] = "127.0.0.1",
     preset: PresetOpt = "paper",
+    defect: Annotated[str | None, typer.Option(
+        help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
+             "weak-bond; tecctl.plant.defects).")] = None,
     module: ModuleOpt = None,
     seed: Annotated[int, typer.Option(help="Sensor-noise seed.")] = 0,
     fault: Annotated[list[str] | None, typer.Option(
@@ -63,7 +66,7 @@ def emulate(
         if pty and tcp is not None:
             raise ConfigError("choose one of --tcp and --pty")
         stop = threading.Event()
-        server = make_emulator(board, tcp=tcp, pty=pty, host=host, preset=preset, module=module,
+        server = make_emulator(board, tcp=tcp, pty=pty, host=host, preset=preset, module=module, defect=defect,
                                seed=seed, faults=fault or [], fault_delay=fault_delay,
                                watchdog=watchdog, address=address, interface=interface,
                                channel=channel)
@@ -88,6 +91,7 @@ def emulate(
 
 def make_emulator(board: str, *, tcp: int | None = None, pty: bool = False,
                   host: str = "127.0.0.1", preset: str = "paper", module: str | None = None,
+                  defect: str | None = None,
                   seed: int = 0, faults: list[str] | None = None, fault_delay: float = 0.5,
                   watchdog: float | None = None, address: int | None = None,
                   interface: str | None = None, channel: str | None = None,
@@ -98,7 +102,7 @@ def make_emulator(board: str, *, tcp: int | None = None, pty: bool = False,
 
     if watchdog is None:
         watchdog = 0.5 if board == "can" else 1.0
-    plant = PlantBoard(preset=preset, module=module, seed=seed, clock=clock, watchdog_s=watchdog)
+    plant = PlantBoard(preset=preset, module=module, defect=defect, seed=seed, clock=clock, watchdog_s=watchdog)
     if board == "can":
         import can
 

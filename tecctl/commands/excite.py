@@ -44,6 +44,9 @@ def excite(
     driver: DriverOpt = "sim",
     module: ModuleOpt = None,
     preset: PresetOpt = "paper",
+    defect: Annotated[str | None, typer.Option(
+        help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
+             "weak-bond; tecctl.plant.defects).")] = None,
     duration: Annotated[float | None, typer.Option(help="Cap the total duration (s).")] = None,
     seed: Annotated[int | None, typer.Option(help="Override the profile's seed.")] = None,
     realtime: RealtimeOpt = False,
@@ -70,7 +73,7 @@ def excite(
     from tecctl.driver import get_driver_class
     from tecctl.log.writer import LogWriter
     from tecctl.profiles import load_profile
-    from tecctl.sweep import run_sweep
+    from tecctl.sweep import SENSOR_COLUMNS, run_sweep
 
     with error_edge():
         if duration is not None and duration <= 0:
@@ -79,17 +82,19 @@ def excite(
         prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
         cls = get_driver_class(driver)
         drv = build_driver(cls, limits, preset=preset, module=module, seed=prof.seed,
-                           realtime=realtime, port=port, address=address, baud=baud,
+                           realtime=realtime, defect=defect, port=port, address=address, baud=baud,
                            interface=interface, channel=channel, timeout=timeout)
         from tecctl.db import open_db, sweep_sha256, try_record
 
         record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
         meta = {
             "kind": "sweep", "module": module, "driver": driver, "preset": preset if cls.simulated else None,
+            "defect": defect,
             "profile": prof.name, "profile_source": prof.source, "profile_seed": prof.seed,
             "sample_period_s": prof.sample_period, "limits": limits.__dict__,
         }
-        writer = LogWriter(out, meta, with_truth=cls.simulated, force=force)
+        writer = LogWriter(out, meta, with_truth=cls.simulated, force=force,
+                           extra_columns=list(SENSOR_COLUMNS))
         n_total = sum(len(r.current) for r in prof.runs)
         complete, reason = False, "interrupted"
         try:

@@ -53,18 +53,24 @@ class ThreeNodeModule(ThreeNodePlant):
 
 
 def make_plant(preset: str | PlantParams, module: str | None = None, spread: float = 0.10,
-               dt: float = 0.01) -> ModulePlant:
+               dt: float = 0.01, defect: str | None = None) -> ModulePlant:
     """The plant of ``module`` (a serial; None: the nominal plant) of ``preset``: a three-node
     preset name or explicit :class:`PlantParams` (tecctl's model, ``module_params`` spread), or a
     foreign family name (:mod:`tecctl.plant.foreign`, its own spread). ValueError for an unknown
-    name."""
+    name. ``defect`` breaks the module (:mod:`tecctl.plant.defects`); a sensor defect is the
+    reading's, applied by :class:`tecctl.plant.module.SimulatedModule`, not here (ValueError)."""
+    from tecctl.plant.defects import SENSOR_DEFECTS, check_defect, defect_network, defect_params
+
+    check_defect(defect)
+    if defect in SENSOR_DEFECTS:
+        raise ValueError(f"defect {defect!r} is the sensor's: build_module applies it")
     if is_foreign(preset):
         from tecctl.plant.foreign.families import family_network
         from tecctl.plant.foreign.network import ForeignPlant
 
         assert isinstance(preset, str)
-        return ForeignPlant(family_network(preset, module, spread), dt=dt)
+        return ForeignPlant(defect_network(family_network(preset, module, spread), defect), dt=dt)
     if isinstance(preset, str) and preset not in PRESET_HELP:
         raise ValueError(f"unknown plant preset {preset!r}; choose one of "
                          f"{', '.join(preset_names())}")
-    return ThreeNodeModule(module_params(preset, module, spread), dt=dt)
+    return ThreeNodeModule(defect_params(module_params(preset, module, spread), defect), dt=dt)

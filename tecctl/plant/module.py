@@ -28,11 +28,15 @@ class SimulatedModule:
     :param seed: seeds the sensor noise, combined with the module ``serial`` so that two modules of
         one run draw different noise.
     :param t0: the timeline's start (s, on the caller's clock).
+    :param sensor_offset_k: a fixed error (K) on every object reading (the ``sensor-offset``
+        defect; the plant and its truth are untouched).
     """
 
     def __init__(self, plant: ModulePlant, *, noise_k: float | None = None, seed: int = 0,
-                 serial: str | None = None, t0: float = 0.0) -> None:
+                 serial: str | None = None, t0: float = 0.0,
+                 sensor_offset_k: float = 0.0) -> None:
         self.plant = plant
+        self.sensor_offset_k = sensor_offset_k
         #: tecctl's three-node parameters; None for a foreign family, which has none
         self.params: PlantParams | None = getattr(plant, "params", None)
         self.noise_k = plant.noise_k if noise_k is None else noise_k
@@ -68,7 +72,8 @@ class SimulatedModule:
 
     def measure_tc(self) -> float:
         """The sensor's reading (°C): what the sensor sees plus one draw of sensor noise."""
-        return self.plant.measured_tc() + self.noise_k * float(self._rng.standard_normal())
+        return (self.plant.measured_tc() + self.sensor_offset_k
+                + self.noise_k * float(self._rng.standard_normal()))
 
     def truth(self, current: float) -> dict[str, float]:
         """The true state for scoring (``tc``, ``tm``, ``th``, ``q_load``, ``dtc_dt``)."""
@@ -111,13 +116,19 @@ class SimulatedModule:
 
 def build_module(preset: str | PlantParams, serial: str | None, *, spread: float = 0.10,
                  dt: float = 0.01, noise_k: float | None = None, seed: int = 0,
-                 t0: float = 0.0) -> SimulatedModule:
+                 t0: float = 0.0, defect: str | None = None) -> SimulatedModule:
     """The simulated module ``serial`` of ``preset`` (a three-node preset or foreign family name,
     or explicit parameters; serial None: the nominal plant) — the one plant construction behind
-    the ``sim`` driver and the emulated boards. An unknown preset is a
+    the ``sim`` driver and the emulated boards. ``defect`` breaks it on purpose
+    (:mod:`tecctl.plant.defects`). An unknown preset or defect is a
     :class:`~tecctl.errors.ConfigError`."""
+    from tecctl.plant.defects import SENSOR_DEFECTS, sensor_offset_k
+
     try:
-        plant = make_plant(preset, serial, spread, dt)
+        offset = sensor_offset_k(defect)
+        plant = make_plant(preset, serial, spread, dt,
+                           defect=None if defect in SENSOR_DEFECTS else defect)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    return SimulatedModule(plant, noise_k=noise_k, seed=seed, serial=serial, t0=t0)
+    return SimulatedModule(plant, noise_k=noise_k, seed=seed, serial=serial, t0=t0,
+                           sensor_offset_k=offset)
