@@ -18,6 +18,14 @@ and a non-zero exit; everything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+#: exit codes of a fit whose module was not accepted (``tecctl fit --accept``): the fit worked,
+#: so no error line, but a line script that checks exit codes must not ship the module
+EXIT_REJECTED = 5  # the module is out of spec: a physical or closed-loop check failed
+EXIT_MODEL_UNIDENTIFIED = 6  # no model of the module validated (it may be fine): refit, resweep
+EXIT_UNCHECKED = 7  # the spec's checks could not run at all: nothing was accepted
+VERDICT_EXIT = {"pass": 0, "reject": EXIT_REJECTED, "model-unidentified": EXIT_MODEL_UNIDENTIFIED,
+                "unchecked": EXIT_UNCHECKED}
+
 
 class TecctlError(Exception):
     """Base of every error tecctl reports to a user. ``exit_code`` is what the CLI exits with."""

@@ -95,7 +95,8 @@ class FitSummary:
 
     @property
     def verdict(self) -> str | None:
-        """``pass`` / ``fail``, or None when no acceptance spec was evaluated."""
+        """``pass`` / ``reject`` / ``model-unidentified`` / ``unchecked``
+        (:data:`tecctl.acceptance.VERDICTS`), or None when no acceptance spec was evaluated."""
         return None if self.acceptance is None else str(self.acceptance["verdict"])
 
     @property
@@ -206,7 +207,8 @@ def fit_module(log: str | Path | FitInputs, out: str | Path, options: FitOptions
         meta = inputs.sweep.meta
         summary.acceptance = evaluate(
             AcceptanceSpec.from_dict(options.accept), summary.to_dict(), out, meta.get("module"),
-            meta.get("preset"), step_plot=plots / "step.png" if plots is not None else None)
+            meta.get("preset"), step_plot=plots / "step.png" if plots is not None else None,
+            sweep=inputs.sweep)
         stage("accept", 1.0)
     if sweep_sha256(inputs.log) != inputs.log_sha256:
         raise ConfigError(f"sweep {inputs.log} changed while it was being fitted")

@@ -90,11 +90,14 @@ def record_fit(db: CalibrationDB, *, serial: str | None, log: str | Path, out: s
             for v, r in summary.get("models", {}).items()})
         if acceptance is not None and acceptance.get("step_plot"):
             details["step_plot"] = acceptance["step_plot"]
+    if acceptance is not None:  # the record's verdict column holds pass/fail (any non-pass)
+        details["acceptance_verdict"] = acceptance["verdict"]
     return int(db.record(
         "fit", serial=serial, station=station, lot=lot, status="ok" if error is None else "failed",
         error=error, log_path=log, log_sha256=log_sha256,
         model_path=out if error is None else None, model_sha256=model_sha256, budget=budget,
-        metrics=metrics, verdict=acceptance["verdict"] if acceptance else None,
+        metrics=metrics,
+        verdict=None if not acceptance else "pass" if acceptance["verdict"] == "pass" else "fail",
         acceptance=acceptance, details=details, started_at=started_at,
         supersede=force and error is None))
 

@@ -1,20 +1,25 @@
-"""Acceptance specs: the thresholds a fitted module must meet, and their evaluation.
+"""Acceptance specs: the windows a module must meet, and their evaluation into a verdict.
 
-A spec is a TOML file (the shipped default: ``profiles/acceptance/default.toml``, installed as
-``tecctl_profiles/acceptance/default.toml``)::
+A spec is a TOML file (shipped: ``profiles/acceptance/default.toml``, generic, wide enough for
+every healthy module of every family, and one per family written by
+``benchmarks/acceptance_spec.py`` from golden modules; installed as ``tecctl_profiles/acceptance``)::
 
     name = "default"
-    [fit]
+    [fit]                         # is there a validated model of the module?
     min_validation_r2 = 0.95      # every fitted surrogate's validation R²
-    max_greybox_rmse_mk = 5.0     # grey-box free-run RMSE, when the fit identified one
-    [closed_loop]                 # optional: a closed-loop run on the simulator twin
-    controller = "pinn+pid"
+    greybox_validated = true      # the grey-box free run within 3x the sensor noise
+    [physical]                    # model-independent measurements of the sweep, [low, high]
+    tec_resistance_ohm = [0.6, 1.6]   # (tecctl.acceptance.physical.MEASUREMENTS)
+    [closed_loop]                 # optional: a closed-loop run on the module (a driver), else on
+    controller = "pinn+pid"       # the validated model's plant; never on an unvalidated twin
     scenario = "step"
     max_settling_s = 10.0         # ±10 mK band
     max_overshoot_mk = 50.0       # optional
 
-The verdict is ``pass`` when no check failed (a check whose input the fit did not produce is
-``skipped``), else ``fail`` with the failed checks named.
+Verdicts (:data:`VERDICTS`): ``reject`` when a check on the module failed (a physical window or
+the closed loop; named in ``failed``); else ``model-unidentified`` when no model validated (the
+module may be fine); else ``unchecked`` when no check ran at all; else ``pass``. A check whose
+input is missing is ``skipped`` and counts for nothing.
 """
 
 from __future__ import annotations
@@ -22,16 +27,19 @@ from __future__ import annotations
 import hashlib
 import math
 import tomllib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from tecctl.acceptance.physical import MEASUREMENTS
 from tecctl.errors import ConfigError
 
 DEFAULT_SPEC = "default"
-_FIT_KEYS = {"min_validation_r2", "max_greybox_rmse_mk"}
+_FIT_KEYS = {"min_validation_r2", "max_greybox_rmse_mk", "greybox_validated"}
 _LOOP_KEYS = {"controller", "scenario", "max_settling_s", "max_overshoot_mk", "seed"}
+#: every verdict; the CLI's exit code for each that is not a pass (tecctl.errors)
+VERDICTS = ("pass", "reject", "model-unidentified", "unchecked")
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,9 @@ class AcceptanceSpec:
     description: str = ""
     min_validation_r2: float | None = None
     max_greybox_rmse_mk: float | None = None
+    greybox_validated: bool = False
+    #: measurement name -> (low, high); either may be None (one-sided)
+    physical: dict[str, tuple[float | None, float | None]] = field(default_factory=dict)
     closed_loop: ClosedLoopCheck | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -59,7 +70,9 @@ class AcceptanceSpec:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AcceptanceSpec:
         loop = d.get("closed_loop")
-        return cls(**{**d, "closed_loop": ClosedLoopCheck(**loop) if loop else None})
+        phys = {k: (v[0], v[1]) for k, v in (d.get("physical") or {}).items()}
+        return cls(**{**d, "physical": phys,
+                      "closed_loop": ClosedLoopCheck(**loop) if loop else None})
 
 
 def builtin_specs() -> dict[str, Any]:
@@ -83,6 +96,34 @@ def _number(table: dict[str, Any], key: str, where: str) -> float | None:
     return float(v)
 
 
+def _window(table: dict[str, Any], key: str, where: str) -> tuple[float | None, float | None]:
+    v = table[key]
+    if not isinstance(v, list) or len(v) != 2:
+        raise ConfigError(f"{where}: [physical] {key} must be [low, high], got {v!r}")
+    lo, hi = _number({"low": v[0]}, "low", f"{where} {key}"), _number({"high": v[1]}, "high",
+                                                                      f"{where} {key}")
+    if lo is not None and hi is not None and lo > hi:
+        raise ConfigError(f"{where}: [physical] {key} has low {lo} above high {hi}")
+    return lo, hi
+
+
+def _parse_closed_loop(loop: dict[str, Any], source: str) -> ClosedLoopCheck:
+    bad = set(loop) - _LOOP_KEYS
+    if bad:
+        raise ConfigError(f"acceptance spec {source}: unknown [closed_loop] keys "
+                          f"{', '.join(sorted(bad))}")
+    check = ClosedLoopCheck(
+        controller=str(loop.get("controller", "pinn+pid")),
+        scenario=str(loop.get("scenario", "step")),
+        max_settling_s=_number(loop, "max_settling_s", source),
+        max_overshoot_mk=_number(loop, "max_overshoot_mk", source),
+        seed=int(loop.get("seed", 0)))
+    if check.max_settling_s is None and check.max_overshoot_mk is None:
+        raise ConfigError(f"acceptance spec {source}: [closed_loop] needs max_settling_s "
+                          "and/or max_overshoot_mk")
+    return check
+
+
 def load_spec(name_or_path: str | Path | None = None) -> AcceptanceSpec:
     """A built-in spec by name (default: ``default``) or a TOML file; one-line errors."""
     key = str(name_or_path or DEFAULT_SPEC)
@@ -99,151 +140,148 @@ def load_spec(name_or_path: str | Path | None = None) -> AcceptanceSpec:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"acceptance spec {source}: invalid TOML ({exc})") from None
-    unknown = set(data) - {"name", "description", "fit", "closed_loop"}
+    unknown = set(data) - {"name", "description", "fit", "physical", "closed_loop"}
     if unknown:
         raise ConfigError(f"acceptance spec {source}: unknown keys {', '.join(sorted(unknown))}")
-    fit = data.get("fit", {})
+    fit, phys = data.get("fit", {}), data.get("physical", {})
     loop = data.get("closed_loop")
-    if not isinstance(fit, dict) or (loop is not None and not isinstance(loop, dict)):
-        raise ConfigError(f"acceptance spec {source}: [fit] and [closed_loop] must be tables")
+    if not isinstance(fit, dict) or not isinstance(phys, dict) or (
+            loop is not None and not isinstance(loop, dict)):
+        raise ConfigError(f"acceptance spec {source}: [fit], [physical] and [closed_loop] "
+                          "must be tables")
     bad = set(fit) - _FIT_KEYS
     if bad:
         raise ConfigError(f"acceptance spec {source}: unknown [fit] keys {', '.join(sorted(bad))}")
-    check = None
-    if loop is not None:
-        bad = set(loop) - _LOOP_KEYS
-        if bad:
-            raise ConfigError(f"acceptance spec {source}: unknown [closed_loop] keys "
-                              f"{', '.join(sorted(bad))}")
-        check = ClosedLoopCheck(
-            controller=str(loop.get("controller", "pinn+pid")),
-            scenario=str(loop.get("scenario", "step")),
-            max_settling_s=_number(loop, "max_settling_s", source),
-            max_overshoot_mk=_number(loop, "max_overshoot_mk", source),
-            seed=int(loop.get("seed", 0)))
-        if check.max_settling_s is None and check.max_overshoot_mk is None:
-            raise ConfigError(f"acceptance spec {source}: [closed_loop] needs max_settling_s "
-                              "and/or max_overshoot_mk")
+    bad = set(phys) - set(MEASUREMENTS)
+    if bad:
+        raise ConfigError(f"acceptance spec {source}: unknown [physical] keys "
+                          f"{', '.join(sorted(bad))} (known: {', '.join(MEASUREMENTS)})")
+    validated = fit.get("greybox_validated", False)
+    if not isinstance(validated, bool):
+        raise ConfigError(f"acceptance spec {source}: greybox_validated must be true or false")
     return AcceptanceSpec(
         name=str(data.get("name", Path(source).stem)), source=source,
         sha256=hashlib.sha256(text.encode()).hexdigest(),
         description=str(data.get("description", "")),
         min_validation_r2=_number(fit, "min_validation_r2", source),
-        max_greybox_rmse_mk=_number(fit, "max_greybox_rmse_mk", source), closed_loop=check)
+        max_greybox_rmse_mk=_number(fit, "max_greybox_rmse_mk", source),
+        greybox_validated=validated,
+        physical={k: _window(phys, k, f"acceptance spec {source}") for k in phys},
+        closed_loop=None if loop is None else _parse_closed_loop(loop, source))
 
 
-def _check(name: str, value: float | None, op: str, limit: float, detail: str = ""
-           ) -> dict[str, Any]:
+def _check(name: str, value: float | None, op: str, limit: Any, detail: str = "",
+           kind: str = "module") -> dict[str, Any]:
+    """One check's entry; ``kind`` is what a failure says: ``module`` (out of spec) or ``model``
+    (not identified)."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
-        return {"check": name, "value": None, "op": op, "limit": limit, "status": "fail",
-                "detail": detail or "no value"}
-    ok = value >= limit if op == ">=" else value <= limit
-    return {"check": name, "value": float(value), "op": op, "limit": limit,
+        return {"check": name, "kind": kind, "value": None, "op": op, "limit": limit,
+                "status": "fail", "detail": detail or "no value"}
+    if op == "in":
+        lo, hi = limit
+        ok = (lo is None or value >= lo) and (hi is None or value <= hi)
+    else:
+        ok = value >= limit if op == ">=" else value <= limit
+    return {"check": name, "kind": kind, "value": float(value), "op": op, "limit": limit,
             "status": "pass" if ok else "fail", "detail": detail}
 
 
-def _skip(name: str, op: str, limit: float, why: str) -> dict[str, Any]:
-    return {"check": name, "value": None, "op": op, "limit": limit, "status": "skipped",
-            "detail": why}
+def _skip(name: str, op: str, limit: Any, why: str, kind: str = "module") -> dict[str, Any]:
+    return {"check": name, "kind": kind, "value": None, "op": op, "limit": limit,
+            "status": "skipped", "detail": why}
+
+
+def verdict_of(checks: list[dict[str, Any]]) -> str:
+    """The verdict of a list of checks (see the module docstring)."""
+    failed = [c for c in checks if c["status"] == "fail"]
+    if any(c["kind"] == "module" for c in failed):
+        return "reject"
+    if failed:
+        return "model-unidentified"
+    if not any(c["status"] == "pass" for c in checks):
+        return "unchecked"
+    return "pass"
 
 
 def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str | Path,
              serial: str | None, preset: str | None = "paper",
-             step_plot: str | Path | None = None) -> dict[str, Any]:
-    """Evaluate ``spec`` on one ``tecctl fit`` summary (its ``models`` and ``greybox`` entries)
-    and, if the spec asks, on a closed-loop run against the simulator twin. Returns the stored
-    acceptance entry: spec, verdict, checks, failed (check names) and the closed-loop metrics."""
+             step_plot: str | Path | None = None, *, sweep: Any = None,
+             driver: Any = None) -> dict[str, Any]:
+    """Evaluate ``spec`` on one module: its sweep's physical measurements (``sweep``, a
+    :class:`tecctl.log.SweepLog`; None: those checks skipped), its fit (``fit_summary``'s
+    ``models`` and ``greybox``) and, if the spec asks, a closed-loop run on ``driver`` (a
+    not yet open driver of the module itself) or else on the validated grey-box model's plant.
+    Returns the stored acceptance entry: spec, verdict, checks, failed and skipped (check
+    names), the physical measurements and the closed-loop metrics."""
     checks: list[dict[str, Any]] = []
+    measured: dict[str, float | None] = {}
+    if spec.physical:
+        if sweep is not None:
+            from tecctl.acceptance.physical import measure
+
+            measured = measure(sweep)
+        for key, window in spec.physical.items():
+            value = measured.get(key)
+            if value is None:
+                why = ("no sweep given" if sweep is None else
+                       "the log lacks its columns (no sink or voltage readback) or the fit failed")
+                checks.append(_skip(key, "in", list(window), why))
+            else:
+                checks.append(_check(key, value, "in", list(window), MEASUREMENTS[key]))
     models = fit_summary.get("models", {})
     if spec.min_validation_r2 is not None:
         for v, r in models.items():
             checks.append(_check(f"validation_r2[{v}]", r["metrics"].get("r2"), ">=",
-                                 spec.min_validation_r2))
+                                 spec.min_validation_r2, kind="model"))
+    gb = fit_summary.get("greybox") or {}
+    if spec.greybox_validated:
+        if not gb:
+            checks.append(_skip("greybox_validated", "==", True, "no grey-box identification",
+                                kind="model"))
+        else:
+            reason = (gb.get("validation") or {}).get("reason") or gb.get("error") or ""
+            checks.append({"check": "greybox_validated", "kind": "model",
+                           "value": gb.get("validation_rmse_mk"), "op": "==", "limit": True,
+                           "status": "pass" if gb.get("ok") else "fail", "detail": reason})
     if spec.max_greybox_rmse_mk is not None:
-        gb = fit_summary.get("greybox") or {}
         rmse = gb.get("validation_rmse_mk") if gb.get("ok") else None
         if rmse is None or not math.isfinite(float(rmse)):
             checks.append(_skip("greybox_rmse_mk", "<=", spec.max_greybox_rmse_mk,
-                                "the fit reports no validated grey-box model"))
+                                "the fit reports no validated grey-box model", kind="model"))
         else:
             checks.append(_check("greybox_rmse_mk", float(rmse), "<=",
-                                 spec.max_greybox_rmse_mk))
+                                 spec.max_greybox_rmse_mk, kind="model"))
     loop_metrics: dict[str, Any] | None = None
     plot_path: str | None = None
     cl = spec.closed_loop
     if cl is not None:
         label = f"{cl.controller} {cl.scenario}"  # surrogate+pid: resolved when run
-        limits = [("settling_s", "max_settling_s", cl.max_settling_s, 1.0),
-                  ("overshoot_mk", "max_overshoot_mk", cl.max_overshoot_mk, 1.0)]
-        try:
-            loop_metrics, plot_path = closed_loop_check(cl, model_dir, serial, preset, step_plot)
-        except ConfigError as exc:
-            for key, _, lim, _ in limits:
-                if lim is not None:
-                    checks.append(_skip(f"{key}[{label}]", "<=", lim, str(exc)))
+        limits = [(k, lim) for k, lim in (("settling_s", cl.max_settling_s),
+                                          ("overshoot_mk", cl.max_overshoot_mk))
+                  if lim is not None]
+        from tecctl.acceptance.closedloop import closed_loop_check, validated_model_driver
+
+        target = driver
+        if target is None and gb.get("ok") and gb.get("params"):
+            target = validated_model_driver(gb["params"], cl.seed)
+        if target is None:
+            why = ("no driver attached and no validated model: the closed-loop check never runs "
+                   "on an unvalidated twin")
+            checks.extend(_skip(f"{k}[{label}]", "<=", lim, why, kind="model")
+                          for k, lim in limits)
         else:
-            for key, _, lim, _ in limits:
-                if lim is not None:
-                    checks.append(_check(f"{key}[{label}]", loop_metrics.get(key), "<=", lim,
-                                         "never settled" if key == "settling_s" else ""))
-    failed = [c["check"] for c in checks if c["status"] == "fail"]
+            try:
+                loop_metrics, plot_path = closed_loop_check(cl, model_dir, target, serial,
+                                                            preset, step_plot)
+            except ConfigError as exc:
+                checks.extend(_skip(f"{k}[{label}]", "<=", lim, str(exc)) for k, lim in limits)
+            else:
+                checks.extend(_check(f"{k}[{label}]", loop_metrics.get(k), "<=", lim,
+                                     "never settled" if k == "settling_s" else "")
+                              for k, lim in limits)
     return {"spec": {"name": spec.name, "source": spec.source, "sha256": spec.sha256},
-            "verdict": "fail" if failed else "pass", "failed": failed, "checks": checks,
-            "closed_loop": loop_metrics, "step_plot": plot_path}
-
-
-def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, serial: str | None,
-                      preset: str | None, plot: str | Path | None = None
-                      ) -> tuple[dict[str, Any], str | None]:
-    """Run ``cl.controller`` on ``cl.scenario`` against ``sim`` (module ``serial``) with the
-    models in ``model_dir``; the scored metrics (and the written plot's path)."""
-    from tecctl.control.build import build_controller
-    from tecctl.control.loop import run_closed_loop
-    from tecctl.control.registry import (
-        GREYBOX,
-        ORACLE,
-        SURROGATE_VARIANTS,
-        describe_need,
-        requirements,
-    )
-    from tecctl.control.resources import load_model_resources
-    from tecctl.control.scenarios import load_scenario
-    from tecctl.driver import Limits, get_driver_class
-    from tecctl.plant.params import module_params
-    from tecctl.surrogate.artifact import find_models
-
-    found = find_models(model_dir)
-    name = cl.controller
-    if name == "surrogate+pid":  # whichever surrogate the fit made, the paper's PINN first
-        pick = next((k for k in ("pinn", *SURROGATE_VARIANTS) if k in found), None)
-        if pick is None:
-            raise ConfigError("surrogate+pid needs a surrogate model; the fit made none")
-        name = f"{pick}+pid"
-    needs = requirements([name])
-    missing = {n for n in needs if n.startswith("surrogate:") and n.split(":", 1)[1] not in found}
-    if missing:
-        raise ConfigError(f"{cl.controller} needs {'; '.join(map(describe_need, sorted(missing)))}"
-                          "; the fit made none")
-    # what the model directory holds; the oracle is the twin's own module (a sim run)
-    resources = load_model_resources(needs & ({GREYBOX} | {f"surrogate:{k}" for k in found}),
-                                     Path(model_dir))
-    if ORACLE in needs:
-        resources.oracle = module_params(preset or "paper", serial)
-    ctrl = build_controller(name, resources)  # a need no one provided (gains): ConfigError, skipped
-    scen = load_scenario(cl.scenario)
-    drv = get_driver_class("sim")(limits=Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0),
-                                  preset=preset or "paper", module=serial, seed=cl.seed)
-    with drv:
-        res = run_closed_loop(drv, ctrl, scen)
-    keep = ("settling_s", "settling_2pct_s", "overshoot_mk", "ss_error_mk", "rmse_mk",
-            "stability_mk")
-    metrics: dict[str, Any] = {k: float(res.metrics[k]) for k in keep if k in res.metrics}
-    metrics.update(controller=name, scenario=cl.scenario, module=serial,
-                   preset=preset or "paper", scored_on=res.metrics.get("scored_on"))
-    written = None
-    if plot is not None:
-        from tecctl.control.plots import plot_runs
-
-        written = str(plot_runs({name: res}, f"{scen.name} on sim {serial or preset} "
-                                f"(acceptance)", plot))
-    return metrics, written
+            "verdict": verdict_of(checks),
+            "failed": [c["check"] for c in checks if c["status"] == "fail"],
+            "skipped": [c["check"] for c in checks if c["status"] == "skipped"],
+            "checks": checks, "physical": measured, "closed_loop": loop_metrics,
+            "step_plot": plot_path}

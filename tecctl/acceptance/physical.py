@@ -7,8 +7,8 @@ samples (no plant model, no identified parameters)::
     tec_resistance_ohm     V = R I + α (T_sink − T_obj) + v0 over every sample with a voltage
     seebeck_v_per_k        readback (the TEC's terminal law: ohmic drop plus Seebeck EMF): R, α,
     sensor_offset_k        and −v0/α, the object sensor's offset against the sink sensor
-    sink_resistance_k_per_w  T_sink's first-order response to the electrical power I·V: its DC
-    sink_time_constant_s     gain (K/W, the hot side's path to the ambient) and time constant
+    sink_joule_gain_k_per_a2  T_sink's first-order response to I and I²: its Joule DC gain
+    sink_time_constant_s      (K/A², the hot side's path to the ambient) and time constant
     dc_gain_k_per_a        T_obj's second-order ARX response to I and I² (shared across runs):
     joule_gain_k_per_a2    the DC gains at zero current (K/A and K/A², Joule heating) and the
     time_constant_s        dominant time constant (s)
@@ -62,34 +62,36 @@ def terminal_law(runs: list[dict[str, np.ndarray]]) -> dict[str, float | None]:
     if not rows:
         return none
     coef = _lstsq(np.vstack(rows), np.concatenate(ys))
-    if coef is None or not coef[1] > 0:
+    if coef is None or coef[1] == 0.0:
         return none
     r_ohm, alpha, v0 = (float(c) for c in coef)
-    # v0 = α (offset): a reading δ too warm makes T_sink − T_obj read δ too low
-    return {"tec_resistance_ohm": r_ohm, "seebeck_v_per_k": alpha,
+    # a reading δ too warm makes T_sink − T_obj read δ too low: v0 = α δ, whichever sign the
+    # module's wiring gives α
+    return {"tec_resistance_ohm": r_ohm, "seebeck_v_per_k": abs(alpha),
             "sensor_offset_k": v0 / alpha}
 
 
 def sink_response(runs: list[dict[str, np.ndarray]], period: float) -> dict[str, float | None]:
-    """The sink sensor's first-order response to the electrical power: T_s[k+1] = a T_s[k] +
-    b P[k] + c with P = I V; DC gain b/(1−a) (K/W) and time constant −period/ln a (s)."""
-    none: dict[str, float | None] = {"sink_resistance_k_per_w": None,
+    """The sink sensor's first-order response to the Joule heat: T_s[k+1] = a T_s[k] + b1 I[k] +
+    b2 I[k]² + c; the Joule DC gain b2/(1−a) (K/A², the hot side's path to the ambient times R)
+    and the time constant −period/ln a (s)."""
+    none: dict[str, float | None] = {"sink_joule_gain_k_per_a2": None,
                                      "sink_time_constant_s": None}
     rows, ys = [], []
     for r in runs:
-        if "v_meas_v" not in r or "t_sink_c" not in r:
+        if "t_sink_c" not in r:
             return none
-        ts, p = r["t_sink_c"][_SKIP:], (r["i_meas_a"] * r["v_meas_v"])[_SKIP:]
-        ok = _finite(ts[:-1], ts[1:], p[:-1])
-        rows.append(np.column_stack([ts[:-1][ok], p[:-1][ok], np.ones(int(ok.sum()))]))
+        ts, i = r["t_sink_c"][_SKIP:], r["i_meas_a"][_SKIP:]
+        ok = _finite(ts[:-1], ts[1:])
+        rows.append(np.column_stack([ts[:-1], i[:-1], i[:-1] ** 2, np.ones(len(i) - 1)])[ok])
         ys.append(ts[1:][ok])
     if not rows:
         return none
     coef = _lstsq(np.vstack(rows), np.concatenate(ys))
     if coef is None or not 0.0 < coef[0] < 1.0:
         return none
-    a, b, _ = (float(c) for c in coef)
-    return {"sink_resistance_k_per_w": b / (1.0 - a),
+    a, _, b2, _ = (float(c) for c in coef)
+    return {"sink_joule_gain_k_per_a2": b2 / (1.0 - a),
             "sink_time_constant_s": -period / math.log(a)}
 
 
@@ -130,7 +132,7 @@ MEASUREMENTS: dict[str, str] = {
     "tec_resistance_ohm": "TEC resistance from the voltage readback (Ω)",
     "seebeck_v_per_k": "module Seebeck coefficient from the voltage readback (V/K)",
     "sensor_offset_k": "object sensor against the sink sensor, through the Seebeck EMF (K)",
-    "sink_resistance_k_per_w": "sink: DC rise per watt of electrical power (K/W)",
+    "sink_joule_gain_k_per_a2": "sink: Joule (I²) DC gain (K/A²)",
     "sink_time_constant_s": "sink: first-order time constant (s)",
     "dc_gain_k_per_a": "object: DC gain at zero current (K/A)",
     "joule_gain_k_per_a2": "object: Joule (I²) DC gain (K/A²)",

@@ -117,8 +117,13 @@ def fit(
             rec = record.finish(summary, budget)
         finally:
             record.close()
+        from tecctl.errors import VERDICT_EXIT
+
+        code = VERDICT_EXIT.get(summary.verdict or "pass", 1)  # not accepted: non-zero
         if json_out:
             print_json({**summary.to_dict(), "record": rec})
+            if code:
+                raise typer.Exit(code)
             return
         _table(summary)
         out_console.print(verdict_line(summary.acceptance, rec))
@@ -130,6 +135,8 @@ def fit(
                 f"{gb['validation_rmse_mk']:.2f} mK on {gb['holdout_runs']} "
                 f"held-out runs, {100 * gb['fraction_used']:.1f} % of the sweep in "
                 f"{gb['segments']} segments, {gb['fit_time_s']:.1f} s")
+        if code:
+            raise typer.Exit(code)
 
 
 @contextmanager
@@ -159,9 +166,17 @@ def verdict_line(acceptance: dict[str, Any] | None, record: dict[str, Any] | Non
     where = f" (recorded as run {record['run']} in {record['db']})" if record else ""
     if acceptance is None:
         return f"no acceptance spec evaluated{where}"
-    if acceptance["verdict"] == "pass":
-        return f"[green]accepted[/] by spec {acceptance['spec']['name']}{where}"
-    return (f"[yellow]REJECTED[/] by spec {acceptance['spec']['name']}: failed "
+    name, verdict = acceptance["spec"]["name"], acceptance["verdict"]
+    skipped = acceptance.get("skipped") or []
+    unchecked = f" ({len(skipped)} skipped: {', '.join(skipped)})" if skipped else ""
+    if verdict == "pass":
+        return f"[green]accepted[/] by spec {name}{unchecked}{where}"
+    if verdict == "model-unidentified":
+        return (f"[yellow]MODEL NOT IDENTIFIED[/] (spec {name}; the module may be fine): "
+                f"failed {', '.join(acceptance['failed']) or 'nothing'}{unchecked}{where}")
+    if verdict == "unchecked":
+        return f"[yellow]NOT CHECKED[/]: no check of spec {name} could run{unchecked}{where}"
+    return (f"[yellow]REJECTED[/] by spec {name}: failed "
             f"{', '.join(acceptance['failed'])}{where}")
 
 

@@ -33,7 +33,7 @@ def _line(r: Any) -> str:
         figs.append(f"settle {cl.get('settling_s', math.nan):.2f} s")
     verdict = "" if r.verdict is None else (
         " [green]pass[/]" if r.verdict == "pass" else
-        f" [yellow]FAIL[/] ({', '.join(r.failed_checks)})")
+        f" [yellow]{r.verdict.upper()}[/] ({', '.join(r.failed_checks)})")
     return (f"[green]✓ {r.serial}[/]{verdict}  {', '.join(figs)}  "
             f"[dim]{r.elapsed_s or 0:.1f} s on {r.worker}, run {r.run_id}[/]")
 
@@ -76,7 +76,7 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
         results = run_batch(logs, out, opts, workers=workers or 1, cluster=cluster, db_path=db,
                             station=station, lot=lot, force=force, on_start=start, on_done=done)
     bad = [r for r in results if not r.ok]
-    rejected = [r for r in results if r.ok and r.verdict == "fail"]
+    rejected = [r for r in results if r.ok and r.verdict not in (None, "pass")]
     if json_out:
         print_json({"out": str(out), "workers": workers, "cluster": cluster,
                     "modules": len(results), "fitted": len(results) - len(bad),
@@ -102,3 +102,7 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
         err_console.print(f"[bold red]error:[/] {len(bad)} of {len(results)} modules failed: "
                           f"{', '.join(r.serial for r in bad)}", highlight=False)
         raise typer.Exit(BATCH_FAILED_EXIT)
+    if rejected:  # every module fitted, but not every one is accepted: the worst verdict's code
+        from tecctl.errors import VERDICT_EXIT
+
+        raise typer.Exit(max(VERDICT_EXIT.get(r.verdict or "pass", 1) for r in rejected))
