@@ -18,7 +18,7 @@ every healthy module of every family, and one per family written by
 
 Verdicts (:data:`VERDICTS`): ``reject`` when a check on the module failed (a physical window or
 the closed loop; named in ``failed``); else ``model-unidentified`` when no model validated (the
-module may be fine); else ``unchecked`` when no check ran at all; else ``pass``. A check whose
+module may be fine), or a model check could not run; else ``unchecked`` when no check ran at all; else ``pass``. A check whose
 input is missing is ``skipped`` and counts for nothing.
 """
 
@@ -196,7 +196,8 @@ def verdict_of(checks: list[dict[str, Any]]) -> str:
     failed = [c for c in checks if c["status"] == "fail"]
     if any(c["kind"] == "module" for c in failed):
         return "reject"
-    if failed:
+    # a model check that failed or could not run (no validated model for the closed loop)
+    if failed or any(c["kind"] == "model" and c["status"] == "skipped" for c in checks):
         return "model-unidentified"
     if not any(c["status"] == "pass" for c in checks):
         return "unchecked"

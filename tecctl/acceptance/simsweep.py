@@ -10,16 +10,16 @@ from tecctl.log import SweepLog, load_log
 
 def simulated_sweep(preset: str, serial: str | None, out: str | Path, *,
                     defect: str | None = None, profile: str = "calibration-small",
-                    current_limit: float = 1.5) -> SweepLog:
+                    current_limit: float = 1.5, duration: float | None = None) -> SweepLog:
     """Sweep module ``serial`` of ``preset`` (broken by ``defect``) with ``profile`` into ``out``
-    (overwritten) and load it back."""
+    (overwritten; ``duration`` caps the profile's total, s) and load it back."""
     from tecctl.driver import Limits
     from tecctl.log.writer import LogWriter
     from tecctl.profiles import load_profile
     from tecctl.sweep import SENSOR_COLUMNS, run_sweep
     from tecctl_drivers.sim import SimDriver
 
-    prof = load_profile(profile, max_current=current_limit)
+    prof = load_profile(profile, duration=duration, max_current=current_limit)
     limits = Limits(current_a=current_limit, tc_min_c=-5.0, tc_max_c=85.0)
     drv = SimDriver(preset=preset, module=serial, seed=prof.seed, limits=limits, defect=defect)
     meta = {"kind": "sweep", "module": serial, "driver": "sim", "preset": preset,
