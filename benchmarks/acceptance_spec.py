@@ -50,8 +50,14 @@ max_settling_s = 30.0
 def golden(family: str, serial: str, work: str) -> dict[str, float | None]:
     from tecctl.acceptance.physical import measure
     from tecctl.acceptance.simsweep import simulated_sweep
+    from tecctl.errors import LogError
+    from tecctl.log import load_log
 
-    return measure(simulated_sweep(family, serial, Path(work) / family / serial))
+    where = Path(work) / family / serial
+    try:  # a complete sweep from an earlier run of this script (same --work) is reused
+        return measure(load_log(where))
+    except LogError:
+        return measure(simulated_sweep(family, serial, where))
 
 
 def window(values: list[float], key: str) -> tuple[float, float]:
@@ -99,6 +105,11 @@ def main() -> None:
         print(f"{fam}: {len(windows)} windows -> {args.out / f'{fam}.toml'}")
     generic = {k: (lo - (WIDEN - 1) * (hi - lo) / 2, hi + (WIDEN - 1) * (hi - lo) / 2)
                for k, (lo, hi) in joined.items()}
+    every = {"paper", "butterfly", *FAMILIES}
+    if set(families) != every:  # a generic window must hold every family's healthy modules
+        print(f"default: not every family measured ({', '.join(sorted(every - set(families)))} "
+              "missing): written without [physical] windows")
+        generic = {}
     desc = (f"generic: every family's golden window joined and widened x{WIDEN:g} "
             f"({', '.join(families)})")
     (args.out / "default.toml").write_text(toml_spec("default", desc, generic))

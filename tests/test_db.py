@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from tecctl.cli import app
 from tecctl.db import MIGRATIONS, SCHEMA_VERSION, CalibrationDB, artifact_sha256, sweep_sha256
-from tecctl.errors import DatabaseError
+from tecctl.errors import EXIT_MODEL_UNIDENTIFIED, DatabaseError
 
 FAST_FIT = ["--budget", "60", "--model", "pinn", "--max-epochs", "2", "--threads", "1",
             "--no-greybox"]
@@ -155,7 +155,7 @@ def test_fit_records_refit_refused_changed_sweep_refused(tmp_path: Path,
     res = runner.invoke(app, ["fit", str(log), *FAST_FIT, "--out", str(m2), "--db", dbp,
                               "--accept", str(spec_file(tmp_path, 1.5, "strict")), "--force",
                               "--json"])
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == EXIT_MODEL_UNIDENTIFIED, res.output  # R² below: not identified
     with CalibrationDB(dbp) as db:
         fits = db.runs("SN0101", "fit")
         assert len(fits) == 2 and fits[0]["superseded_by"] == fits[1]["id"]

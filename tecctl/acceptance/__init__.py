@@ -247,8 +247,9 @@ def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str |
     if spec.max_greybox_rmse_mk is not None:
         rmse = gb.get("validation_rmse_mk") if gb.get("ok") else None
         if rmse is None or not math.isfinite(float(rmse)):
+            # the legacy limit: no grey-box model skips it (``greybox_validated`` insists)
             checks.append(_skip("greybox_rmse_mk", "<=", spec.max_greybox_rmse_mk,
-                                "the fit reports no validated grey-box model", kind="model"))
+                                "the fit reports no validated grey-box model"))
         else:
             checks.append(_check("greybox_rmse_mk", float(rmse), "<=",
                                  spec.max_greybox_rmse_mk, kind="model"))
