@@ -5,14 +5,16 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from tecctl.control.base import Controller, Gains
 from tecctl.control.controllers import PidController
+from tecctl.control.estimated import EstimatedHybridController, FilteredController, StateEstimate
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.mpc import MpcController, mpc_estimator
 from tecctl.control.scenarios import Scenario, load_scenario
-from tecctl.control.supervisor import Supervisor
+from tecctl.control.supervisor import Supervisor, SupervisorLimits
 from tecctl.plant.params import module_params
 from tecctl_drivers.sim import SimDriver
 
@@ -33,13 +35,63 @@ def short(name: str, duration: float) -> Scenario:
     return Scenario(s.name, "", duration, s.initial_tc, s.setpoints, s.disturbances)
 
 
+class NisRecorder(Controller):
+    """``inner`` as is, with the normalised innovation it exposes recorded every cycle."""
+
+    def __init__(self, inner: Controller) -> None:
+        super().__init__()
+        self.inner, self.name = inner, inner.name
+        self.nis: list[float] = []
+
+    def reset(self, measurement: float, current: float) -> None:
+        self.inner.reset(measurement, current)
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        u = self.inner.update(setpoint, measurement, current, dt)
+        self.last = self.inner.last
+        self.nis.append(float(self.last["nis_avg"]))  # a KeyError: the watch would be blind
+        return u
+
+
 @pytest.mark.parametrize(("preset", "scenario", "duration"), [
     ("paper", "step", 20.0), ("butterfly", "step", 20.0), ("paper", "disturbance", 40.0),
     ("butterfly", "tracking", 70.0)])
 def test_no_trip_on_a_healthy_mpc(preset: str, scenario: str, duration: float) -> None:
+    """No trip, with the innovation watch live: the MPC exposes its filter's NIS, which stays
+    well under the limit (the transients of a step or a declared disturbance included)."""
     p = module_params(preset, "SN0001")
-    sup, _ = run(preset, MpcController(p, mpc_estimator(p), "mpc-oracle"), short(scenario, duration))
+    rec = NisRecorder(MpcController(p, mpc_estimator(p), "mpc-oracle"))
+    sup, _ = run(preset, rec, short(scenario, duration))
     assert sup.events == []
+    assert len(rec.nis) == round(duration / 0.01)
+    assert max(rec.nis) < 0.25 * SupervisorLimits().nis_limit
+    # a well-modelled plant in steady state: the NIS averages ≈ 1 (the filter's own spread)
+    assert 0.3 < float(np.median(rec.nis)) < 3.0
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_no_trip_on_a_healthy_estimated_controller(kind: str) -> None:
+    """The fixed-Q filter of ``ekf+ff+pid`` / ``ukf+ff+pid`` exposes its NIS as well (it keeps no
+    average of its own: the controller's state does), ≈ 1 on the true model, and does not trip."""
+    p = module_params("paper", "SN0001")
+    rec = NisRecorder(EstimatedHybridController(StateEstimate(kind, p)))
+    sup, _ = run("paper", rec, short("step", 20.0))
+    assert sup.events == []
+    assert 0.3 < float(np.median(rec.nis)) < 3.0 and max(rec.nis) < 100.0
+
+
+def test_innovation_watch_trips_on_a_model_the_filter_cannot_follow() -> None:
+    """A filter whose model has five times the cold node's heat capacity: its innovations blow
+    up in the step (the NIS beyond the limit for the hold time, measured 1.0 s of it), and the
+    innovation watch, not the envelope, trips (about a second after the step at 5 s). The PID on
+    the filtered T_c keeps the loop itself within its envelope, so only the innovation shows it."""
+    true = module_params("paper", "SN0001")
+    wrong = replace(true, c_c=5.0 * true.c_c)
+    rec = NisRecorder(FilteredController(PidController(), StateEstimate("ekf", wrong)))
+    sup, _ = run("paper", rec, short("step", 20.0))
+    assert max(rec.nis) > SupervisorLimits().nis_limit
+    assert sup.events and "innovation" in sup.events[0]["reason"]
+    assert 5.0 + SupervisorLimits().nis_hold_s <= sup.events[0]["t_s"] < 7.0
 
 
 def test_no_trip_on_the_slow_paper_pid() -> None:

@@ -20,7 +20,9 @@ Neither builds its estimator: a :class:`StateEstimate` is built beside the contr
 
 Both need the grey-box model that ``tecctl fit`` stores in the artifact
 (:func:`tecctl.surrogate.artifact.load_greybox`). Diagnostics per cycle in ``.last``:
-``tc_est``, ``tm_est``, ``th_est`` (°C) and ``q_dist_w`` (W); the loop collects the hidden-node
+``tc_est``, ``tm_est``, ``th_est`` (°C), ``q_dist_w`` (W) and ``nis_avg`` (the filter's normalised
+innovation squared, averaged over 0.1 s: ≈ 1 on a well-modelled plant; read by the supervisor's
+innovation watch, :mod:`tecctl.control.supervisor`); the loop collects the hidden-node
 estimates and, on ``sim``, scores them against the true nodes (``tm_est_rmse_mk``,
 ``th_est_rmse_mk``).
 
@@ -67,14 +69,23 @@ class StateEstimate:
         self.kind = kind
         self.params = params
         self.est: Estimator = make_estimator(kind, params, **noise)
+        self.nis_avg = 1.0
 
     def reset(self, measurement: float, current: float) -> None:
         tm, th = settled_hidden(self.params, measurement, current)
         self.est.reset(measurement, tm, th)
+        self.nis_avg = 1.0
 
     def step(self, measurement: float, current: float, dt: float) -> float:
         """Filter this cycle's measurement; returns the filtered Tc."""
-        return float(self.est.step(measurement, current, dt)[0])
+        tc = float(self.est.step(measurement, current, dt)[0])
+        # the normalised innovation squared y²/S, averaged as the adaptive filter does (the
+        # same formula and time constant, so equal to its own where it keeps one; a fixed-Q
+        # filter keeps none): what the supervisor's innovation watch reads
+        flt = self.est.ekf if isinstance(self.est, EkfEstimator) else self.est.ukf
+        nis = float(flt.y[0]) ** 2 / float(flt.S[0, 0])
+        self.nis_avg += (dt / (self.est.nis_tau_s + dt)) * (nis - self.nis_avg)
+        return tc
 
     @property
     def x(self) -> np.ndarray:
@@ -84,7 +95,7 @@ class StateEstimate:
     def diagnostics(self) -> dict[str, float]:
         x = self.est.x
         return {"tc_est": float(x[0]), "tm_est": float(x[1]), "th_est": float(x[2]),
-                "q_dist_w": float(x[3])}
+                "q_dist_w": float(x[3]), "nis_avg": self.nis_avg}
 
 
 class GreyBoxRateModel(RateModel):
