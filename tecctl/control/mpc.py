@@ -13,14 +13,21 @@ Every cycle (10 ms):
    their spread — in a transient on a module whose parameters differ from the model's. On
    the paper preset this took the step on a ±10 % module (SN0002, model of SN0001) from 0.71 s
    to 0.17 s and the steady-state p-p from 3.1 to 1.7 mK (benchmarks/reports/baselines.md).
-2. **Model.** The right-hand side is linearised about x̂: a state Jacobian J (at the last
-   applied current) and the input term g(u) = f(x̂, u) − f(x̂, 0), which at fixed temperatures is
-   *exactly* quadratic in u (Peltier ∝ u, Joule ∝ u²), so g(u) = g1·u + g2·u² from three
-   evaluations. Within block k, g is linearised about the previous solution's current ū_k
-   (a real-time iteration: the Joule term, 1.2 W at 1.5 A against 3.2 W of Peltier, is where a
-   single linearisation about the operating point goes wrong). J has real negative eigenvalues
-   (an RC network), so e^{Jh} and ∫e^{Js}ds come from one 3×3 eigendecomposition for all block
-   lengths.
+2. **Model.** The right-hand side is linearised *along the predicted trajectory* (LTV, a
+   real-time iteration): each block is cut into the segments of its constraint points (step 6)
+   and, per segment j, linearised at the midpoint x̄_j of the last plan's predicted trajectory
+   (shifted by the period just gone and moved by what the estimate has seen since) and that
+   block's planned current ū_k: ẋ ≈ f(x̄_j, ū_k) + J_j·(x − x̄_j) + b_j·(u − ū_k), J_j and the
+   input slope b_j from one vectorised evaluation of f (at fixed temperatures f is *exactly*
+   quadratic in u, Peltier ∝ u, Joule ∝ u², so b_j = g1 + 2·g2·ū_k from three currents). Each
+   segment is integrated exactly (J_j has real negative eigenvalues, an RC network: one batched
+   3×3 eigendecomposition for all segments). When the new plan's currents or trajectory moved
+   away from what they were linearised about (a setpoint step), the cycle linearises again along
+   the new plan (at most twice more); in steady state the shifted trajectory is still accurate
+   and a cycle linearises once. Why: the MPC before linearised once per cycle, at x̂ with the
+   Jacobian at the last current, which on butterfly (the mount node moves ~1.5 K a period at
+   full current) mispredicted a full-current step by tens of mK within 0.1 s; along the plan the
+   prediction of a heat-brake-hold plan matches the nonlinear model to < 0.01 mK (tested).
 3. **Move blocking.** The horizon (default ≈ 3 s, about half the slowest time constant of the
    paper preset and well beyond the fast ones) is cut into 15 blocks of 1, 1, 2, 2, 3, 4, 6, 8,
    12, 16, 24, 32, 48, 64, 80 periods with the current constant in each: fine where the
@@ -47,9 +54,17 @@ Every cycle (10 ms):
    the same projected Newton). Why not the dual: it is box-constrained in the multipliers, but
    with ~100 rows on 15 variables and cond(H) ≈ 1e10 its Newton systems are singular and it did
    not converge in a real-time budget; the augmented Lagrangian keeps H's own conditioning.
-   Limitation: one linearisation per cycle (Jacobian at the last current) mispredicts the
-   butterfly mount's pre-heating at ±1.5 A, so even on the true model the step still overshoots
-   (~80 mK instead of ~350 mK): per-block Jacobians are the next step.
+   Limitation (why it is still opt-in): on butterfly the constrained step is razor-edged. A
+   period of full current moves the mount node ~1.5 K, so where the plan switches from heating
+   to braking decides the overshoot to hundreds of mK per period; the move-blocked plan is not
+   shift-invariant (last cycle's plan is not in this cycle's block structure), so a plan that
+   met the constraint can leave the next cycle with none that does, and the tangent of the
+   Joule term at the last plan mispredicts a reversal (g2·Δu², watts). On the true SN0001 model
+   the constrained step's overshoot then ranges from ~25 to ~145 mK with the run's details (the
+   unconstrained one: ~100 mK; 352 mK before the LTV prediction). Tried and not enough: the
+   chord of the Joule term over the currents tried, an SQP exact in u with a merit line search,
+   twelve one-period blocks; what it needs is a shift-invariant (or time-varying) blocking so
+   the constraint stays recursively feasible.
 
 ``mpc`` uses the grey-box model that ``tecctl fit`` identified (requirement ``greybox``);
 ``mpc-oracle`` (simulator only, for the bounds study) uses the module's true parameters
@@ -96,8 +111,12 @@ CONSTRAINT_POINTS = 4
 #: exact L1 penalty of a predicted overshoot (cost per K of violation): far above any
 #: multiplier the feasible QP needs, so the soft constraint binds exactly when it can be met
 OVERSHOOT_PENALTY = 1e4
-#: extra linearisations of a constrained plan that moved far from its linearisation currents
+#: extra linearisations in a cycle whose plan moved away from what it was linearised about (a
+#: step): at most this many, while the plan's currents moved by RELIN_TOL_A or its trajectory
+#: by RELIN_TOL_K
 RELINEARISE = 2
+RELIN_TOL_A = 0.02
+RELIN_TOL_K = 0.2
 BAND_K = 0.010  # inside ±10 mK of the setpoint the constraint holds on both sides
 
 
@@ -226,10 +245,9 @@ class MpcController(Controller):
         readback lags its command by more than a period would turn that lag into a false offset,
         so turn it off there (the heat-load state then absorbs a current offset, more slowly).
     :param overshoot_mk: the overshoot limit of a setpoint step (mK, e.g.
-        :data:`OVERSHOOT_LIMIT_MK`); None (the default, for now): unconstrained, the MPC before
-        issue 14. Not yet the default: on butterfly the single linearisation (state Jacobian at
-        the last current) mispredicts the mount's pre-heating at ±1.5 A, so even on the true
-        model the constrained plan still overshoots (~150 mK instead of ~350 mK).
+        :data:`OVERSHOOT_LIMIT_MK`); None (the default, for now): unconstrained. Not yet the
+        default: on butterfly the constrained step is not recursively feasible under the move
+        blocking (see the module docstring, step 6), so on the plant it overshoots ~25–145 mK.
     :param model_margin_mk: how much of the limit is kept for model error: the prediction may
         pass the setpoint by ``overshoot_mk − model_margin_mk``.
     :param points_per_block: constraint points per block (at most one per period).
@@ -261,15 +279,21 @@ class MpcController(Controller):
             raise ValueError("overshoot_mk must exceed model_margin_mk >= 0")
         self.overshoot_k = None if overshoot_mk is None else 1e-3 * overshoot_mk
         self.allowed_k = None if overshoot_mk is None else 1e-3 * (overshoot_mk - model_margin_mk)
-        # sub-block times (s from the block's start) of the intermediate constraint points, so
-        # the fast node cannot pass the limit between two block ends
-        self._sub = [dt * np.arange(1, m) * (b / m) for b in self.blocks
-                     for m in [min(int(b), points_per_block)]]
-        times = np.concatenate([self.h, *self._sub])
-        self._uniq, inv = np.unique(times, return_inverse=True)
-        self._inv = inv[:self.n]
-        cuts = np.cumsum([len(x) for x in self._sub])
-        self._sub_inv = np.split(inv[self.n:], cuts[:-1])
+        # prediction segments: each block cut into min(b, points_per_block) equal segments; the
+        # model is linearised per segment (LTV) and T_c is constrained at every segment end, so
+        # the fast node cannot pass the limit between two constraint points
+        per = [min(int(b), points_per_block) for b in self.blocks]
+        self._seg_h = np.concatenate([np.full(m, dt * b / m) for b, m in zip(self.blocks, per,
+                                                                            strict=True)])
+        self._seg_block = np.repeat(np.arange(self.n), per)
+        self._block_end = np.cumsum(per)  # index (into the segment boundaries) of each block end
+        self._t_bound = np.concatenate([[0.0], np.cumsum(self._seg_h)])  # (n_seg + 1,)
+        self._t_mid = 0.5 * (self._t_bound[:-1] + self._t_bound[1:])
+        self.dt = dt
+        #: the last plan's predicted (T_c, T_m, T_h) at the segment boundaries, (n_seg + 1, 3):
+        #: the next cycle linearises along it, shifted by a period (real-time iteration)
+        self._traj: np.ndarray | None = None
+        self.linearisations = 0
         self._lam: np.ndarray | None = None  # the dual's warm start
         self.constraint_active = False
         self.u_plan = np.zeros(self.n)  # planned *applied* currents of the blocks
@@ -284,93 +308,148 @@ class MpcController(Controller):
         self.u_prev = current
         self.u_cmd = current
         self.offset = 0.0
+        self._traj = None
+        self._lam = None
 
-    def _model(self, x: np.ndarray, u_lin: float
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(J, f0, g1, g2) at state x (tc, tm, th, qd): the state Jacobian at ``u_lin``, the drift
-        f(x, 0) and the input term g(u) = g1·u + g2·u² (3-vectors)."""
-        tc, tm, th, qd = (float(v) for v in x)
+    def _model(self, x_lin: np.ndarray, u_lin: np.ndarray, qd: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The right-hand side linearised at m points (T_c, T_m, T_h) ``x_lin`` (m, 3) with
+        currents ``u_lin`` (m,) and the heat load q_laser + ``qd``: (J, f, b), the state
+        Jacobians (m, 3, 3), f(x̄, ū) (m, 3) and ∂f/∂u at (x̄, ū) (m, 3). One vectorised
+        evaluation: at fixed temperatures f is exactly quadratic in u (Peltier ∝ u, Joule ∝ u²),
+        so f(x̄, ·) = f0 + g1·u + g2·u² follows from the currents −limit, 0, +limit."""
         e = 1e-4
         lim = self.limit
-        tcs = np.array([tc, tc + e, tc, tc, tc, tc, tc])
-        tms = np.array([tm, tm, tm + e, tm, tm, tm, tm])
-        ths = np.array([th, th, th, th + e, th, th, th])
-        us = np.array([u_lin, u_lin, u_lin, u_lin, -lim, 0.0, lim])
-        r = np.array(self._rhs(tcs, tms, ths, us, self.q0 + qd, self.ta))  # (3, 7)
-        jac = (r[:, 1:4] - r[:, :1]) / e
-        f0 = r[:, 5]
-        g1 = (r[:, 6] - r[:, 4]) / (2.0 * lim)
-        g2 = (r[:, 6] + r[:, 4] - 2.0 * f0) / (2.0 * lim * lim)
-        return jac, f0, g1, g2
+        m = len(u_lin)
+        # columns: base, +e on each node (at ū), then −limit, 0, +limit (at x̄)
+        tcs = np.repeat(x_lin[:, :1], 7, axis=1)
+        tms = np.repeat(x_lin[:, 1:2], 7, axis=1)
+        ths = np.repeat(x_lin[:, 2:3], 7, axis=1)
+        tcs[:, 1] += e
+        tms[:, 2] += e
+        ths[:, 3] += e
+        us = np.empty((m, 7))
+        us[:, :4] = u_lin[:, None]
+        us[:, 4:] = (-lim, 0.0, lim)
+        r = np.stack(self._rhs(tcs, tms, ths, us, self.q0 + qd, self.ta), axis=1)  # (m, 3, 7)
+        jac = (r[:, :, 1:4] - r[:, :, :1]) / e
+        g1 = (r[:, :, 6] - r[:, :, 4]) / (2.0 * lim)
+        g2 = (r[:, :, 6] + r[:, :, 4] - 2.0 * r[:, :, 5]) / (2.0 * lim * lim)
+        return jac, r[:, :, 0], g1 + 2.0 * g2 * u_lin[:, None]
+
+    def _predict(self, x0: np.ndarray, x_lin: np.ndarray, qd: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+        """The LTV prediction from x0 (T_c, T_m, T_h) along the linearisation points ``x_lin``
+        (n_seg, 3, one per segment) with the block currents of ``self.u_plan``: in segment j,
+        ẋ = f(x̄_j, ū_j) + J_j·(x − x̄_j) + b_j·(u − ū_j), integrated exactly over the segment.
+
+        Returns (Z, S, jac_last, ss0, s1): the state at the segment boundaries x = Z + S·u,
+        Z (n_seg + 1, 3) and S (n_seg + 1, 3, n); and the last segment's model steady state
+        T_c,ss = ss0 + s1·u_N (the terminal term)."""
+        u_lin = self.u_plan[self._seg_block]
+        jac, f_lin, b = self._model(x_lin, u_lin, qd)
+        drift = f_lin - b * u_lin[:, None]  # the affine model's input-free term at x̄
+        lam, vec = np.linalg.eig(jac)  # an RC network: real, negative (complex-safe anyway)
+        vinv = np.linalg.inv(vec)
+        hl = lam * self._seg_h[:, None]
+        ex = np.exp(hl)
+        small = np.abs(hl) < 1e-8
+        phi = np.where(small, self._seg_h[:, None], (ex - 1.0) / np.where(small, 1.0, lam))
+        a_seg = np.einsum("sij,sj,sjl->sil", vec, ex, vinv).real  # e^{J h}, (n_seg, 3, 3)
+        p_seg = np.einsum("sij,sj,sjl->sil", vec, phi, vinv).real  # ∫₀ʰ e^{Js} ds
+        # x⁺ = a·x + w + pb·u_k with w = x̄ − a·x̄ + P·drift (the affine part)
+        w = x_lin - np.einsum("sij,sj->si", a_seg, x_lin) + np.einsum("sij,sj->si", p_seg, drift)
+        pb = np.einsum("sij,sj->si", p_seg, b)
+        n_seg = len(self._seg_h)
+        z_all = np.empty((n_seg + 1, 3))
+        s_all = np.empty((n_seg + 1, 3, self.n))
+        z = np.asarray(x0, dtype=float)
+        s = np.zeros((3, self.n))
+        z_all[0], s_all[0] = z, s
+        for j in range(n_seg):
+            a = a_seg[j]
+            z = a @ z + w[j]
+            s = a @ s
+            s[:, self._seg_block[j]] += pb[j]
+            z_all[j + 1], s_all[j + 1] = z, s
+        jl = jac[-1]
+        ss0 = float(x_lin[-1, 0] - np.linalg.solve(jl, drift[-1])[0])
+        s1 = float(-np.linalg.solve(jl, b[-1])[0])
+        return z_all, s_all, jl, ss0, s1
+
+    def _lin_points(self, traj: np.ndarray, shift: float) -> np.ndarray:
+        """Linearisation points: ``traj`` (n_seg + 1, 3, at the segment boundaries) at the
+        segment midpoints ``shift`` seconds later, (n_seg, 3)."""
+        t = self._t_mid + shift
+        return np.stack([np.interp(t, self._t_bound, traj[:, i]) for i in range(3)], axis=1)
 
     def plan(self, setpoint: float) -> np.ndarray:
         """Solve the QP from the present estimate; returns the planned block currents (applied
         at the board: the command plus the input offset, bounded so the command is within
-        ±limit)."""
+        ±limit). Linearised along the last plan's predicted trajectory (shifted by a period,
+        moved to the present estimate), then, while the new plan's trajectory or currents moved
+        away from that linearisation, again along the new one (at most :data:`RELINEARISE`
+        more times)."""
         x = self.state.x
-        jac, f0, g1, g2 = self._model(x, self.u_prev)
-        lam, vec = np.linalg.eig(jac)
-        lam, vec = lam.real, vec.real
-        vinv = np.linalg.inv(vec)
-        hh = self._uniq[:, None]
-        ex = np.exp(lam[None, :] * hh)
-        phi = (ex - 1.0) / lam[None, :]
-        a_u = np.einsum("ij,kj,jl->kil", vec, ex, vinv)  # (n_unique, 3, 3)
-        p_u = np.einsum("ij,kj,jl->kil", vec, phi, vinv)
-        ub = self.u_plan
-        gk = g1[None, :] + 2.0 * g2[None, :] * ub[:, None]  # g'(ū_k), (n, 3)
-        off = f0[None, :] + g1[None, :] * ub[:, None] + g2[None, :] * (ub * ub)[:, None] - gk * ub[:, None]
-        n = self.n
-        z = np.zeros(3)
-        sens = np.zeros((3, n))
-        y_free = np.empty(n)
-        gam = np.empty((n, n))
-        rows: list[np.ndarray] = []  # T_c sensitivities to u at the constraint points
-        frees: list[float] = []  # and the free responses there (K from tc)
-        constrained = self.allowed_k is not None
-        for k in range(n):
-            a, p = a_u[self._inv[k]], p_u[self._inv[k]]
-            if constrained:
-                pg, po = p_u @ gk[k], p_u @ off[k]  # (n_unique, 3)
-                for j in self._sub_inv[k]:
-                    row = a_u[j][0] @ sens
-                    row[k] += pg[j, 0]
-                    rows.append(row)
-                    frees.append(float(a_u[j][0] @ z + po[j, 0]))
-            z = a @ z + p @ off[k]
-            sens = a @ sens
-            sens[:, k] += p @ gk[k]
-            y_free[k] = z[0]
-            gam[k] = sens[0]
-        tc = float(x[0])
+        x0, qd = np.asarray(x[:3], dtype=float), float(x[3])
+        if self._traj is None:
+            x_lin = np.repeat(x0[None, :], len(self._seg_h), axis=0)
+        else:
+            # the last plan's trajectory a period on, moved by what the estimate has seen since
+            now = np.array([np.interp(self.dt, self._t_bound, self._traj[:, i]) for i in range(3)])
+            x_lin = self._lin_points(self._traj, self.dt) + (x0 - now)
+        self.qp_iters = 0
+        self.linearisations = 0
+        u = self.u_plan
+        for it in range(RELINEARISE + 1):
+            u, z_all, s_all = self._solve(setpoint, x0, x_lin, qd)
+            traj = z_all + s_all @ u
+            moved_u = float(np.max(np.abs(u - self.u_plan)))
+            self.u_plan = u
+            if it == RELINEARISE:
+                break
+            new_lin = self._lin_points(traj, 0.0)
+            moved_x = float(np.max(np.abs(new_lin - x_lin)))
+            if moved_u < RELIN_TOL_A and moved_x < RELIN_TOL_K:
+                break
+            x_lin = new_lin
+        self._traj = traj
+        return u
+
+    def _solve(self, setpoint: float, x0: np.ndarray, x_lin: np.ndarray, qd: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One QP on the LTV prediction along ``x_lin``; returns (u, Z, S) (see
+        :meth:`_predict`)."""
+        self.linearisations += 1
+        z_all, s_all, _, ss0, s1 = self._predict(x0, x_lin, qd)
+        ends = self._block_end
+        gam = s_all[ends, 0, :]  # T_c at the block ends: y = y_free + gam·u
+        y_free = z_all[ends, 0]
         w = self.h
-        err = y_free + tc - setpoint
+        err = y_free - setpoint
         hmat = (gam.T * w) @ gam + self._dtd
         grad = gam.T @ (w * err)
         grad[0] -= self.rho * self.u_prev
         # terminal: model steady state with the last block's current holds the setpoint
-        jinv = np.linalg.inv(jac)
-        s0 = -(jinv @ off[-1])[0]
-        s1 = -(jinv @ gk[-1])[0]
         hmat[-1, -1] += self.terminal * s1 * s1
-        grad[-1] += self.terminal * s1 * (tc + s0 - setpoint)
+        grad[-1] += self.terminal * s1 * (ss0 - setpoint)
         lo, hi = -self.limit + self.offset, self.limit + self.offset
-        u, self.qp_iters = solve_box_qp(hmat, grad, lo, hi, self.u_plan)  # clips the warm start
+        u, iters = solve_box_qp(hmat, grad, lo, hi, self.u_plan)  # clips the warm start
+        self.qp_iters += iters
         self.constraint_active = False
-        if not constrained:
-            return u
-        assert self.allowed_k is not None
-        a_mat = np.vstack([*rows, gam])
-        y0 = np.concatenate([frees, y_free]) + tc - setpoint  # predicted e at u = 0
-        a_mat, b = self._overshoot_rows(a_mat, y0, setpoint - tc)
+        if self.allowed_k is None:
+            return u, z_all, s_all
+        # predicted e at u = 0 and its sensitivity at every segment end
+        a_mat, b = self._overshoot_rows(s_all[1:, 0, :], z_all[1:, 0] - setpoint,
+                                        setpoint - float(x0[0]))
         if np.all(a_mat @ u <= b + 1e-9):
             self._lam = None
-            return u  # the box-only optimum meets the constraint: it is the solution
+            return u, z_all, s_all  # the box-only optimum meets the constraint: the solution
         u, self._lam, iters = solve_soft_qp(hmat, grad, a_mat, b, OVERSHOOT_PENALTY, lo, hi,
                                             u, self._lam)
         self.qp_iters += iters
         self.constraint_active = True
-        return u
+        return u, z_all, s_all
 
     def _overshoot_rows(self, a_mat: np.ndarray, y0: np.ndarray, to_go: float
                         ) -> tuple[np.ndarray, np.ndarray]:
@@ -393,13 +472,6 @@ class MpcController(Controller):
         # being left to the slow heat-load state (which would hold T_c off for the pulse).
         self.offset = float(current) - self.u_cmd if self.plan_offset else 0.0
         u = self.plan(setpoint)
-        for _ in range(RELINEARISE):
-            # a plan far from the currents it was linearised about (a step): once more about
-            # the plan itself, so the constraint holds on the Joule term actually planned
-            if not self.constraint_active or float(np.max(np.abs(u - self.u_plan))) < 0.05:
-                break
-            self.u_plan = u
-            u = self.plan(setpoint)
         # warm start of the next cycle: the plan, re-anchored at the next period
         self.u_plan = u
         self.u_prev = float(u[0])
