@@ -44,12 +44,11 @@ Layout: segment selection and batching in :mod:`tecctl.estimate.segments`, the f
 from __future__ import annotations
 
 import math
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from tecctl.estimate.greybox_analysis import (
     ALL_PARAMS,
@@ -60,15 +59,22 @@ from tecctl.estimate.greybox_analysis import (
     SCALE_PARAM,
     UNIDENTIFIABLE_REL,
     WEAK_SE,
-    identifiability,
     param_errors,
-    truth_params,
 )
 from tecctl.estimate.segments import Batch, Segment, make_batch, select_segments
 from tecctl.log.loader import SweepLog
 from tecctl.plant.freerun import choose_substeps, simulate_batch
-from tecctl.plant.params import PlantParams, get_preset, prior_preset
+from tecctl.plant.params import PlantParams, get_preset
+from tecctl.plant.statemodel import (
+    StateModel,
+    ThreeNodeModel,
+    model_from_dict,
+    simulate_lagged,
+)
 from tecctl.plant.states import HOLD_BRACKET_A, start_hidden
+
+#: the sensor-lag time constant (s), fitted in log space by the lagged structures
+LAG_PARAM = "lag_s"
 
 # Re-exported: callers (tests, benchmarks, fit reports) import these from here.
 __all__ = ["ALL_PARAMS", "FIXED_BY_FAMILY", "HOLD_BRACKET_A", "LIN_PARAMS", "LOG_PARAMS",
@@ -77,6 +83,8 @@ __all__ = ["ALL_PARAMS", "FIXED_BY_FAMILY", "HOLD_BRACKET_A", "LIN_PARAMS", "LOG
            "make_batch", "param_errors", "select_segments", "simulate_batch"]
 
 VERBOSE = 0
+#: ``progress(stage, fraction)``: the search reports its stages through it
+Progress = Callable[[str, float], None]
 # old private names, kept for existing imports
 _make_batch = make_batch
 _settled_hidden = start_hidden
@@ -95,6 +103,18 @@ class GreyBoxResult:
     #: the verdict on the held-out free run (see :func:`validation_verdict`); an artifact
     #: written before it existed has none and counts as not validated
     validation: dict[str, Any] = field(default_factory=dict)
+    #: the model that serves the MPC and the Kalman filters (:func:`tecctl.plant.statemodel.
+    #: model_from_dict`); empty in an artifact written before the search: ``params`` serves
+    model: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def structure(self) -> str:
+        """The serving model's structure ("threenode-junction-m", "lti-4", ...)."""
+        return str(self.model.get("structure", f"threenode-junction-{self.params.junction}"))
+
+    def state_model(self) -> StateModel:
+        """The serving model through the consumers' protocol."""
+        return model_from_dict(self.model) if self.model else ThreeNodeModel(self.params)
 
     @property
     def validated(self) -> bool:
@@ -106,7 +126,7 @@ class GreyBoxResult:
         return {"params": self.params.to_dict(), "validation_rmse_mk": self.validation_rmse_mk,
                 "fraction_used": self.fraction_used, "identifiability": self.identifiability,
                 "param_errors": self.param_errors, "fit": self.fit,
-                "validation": self.validation}
+                "validation": self.validation, "model": self.model}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GreyBoxResult:
@@ -117,14 +137,16 @@ class GreyBoxResult:
                    param_errors=None if d.get("param_errors") is None else
                    {k: float(v) for k, v in d["param_errors"].items()},
                    fit=dict(d.get("fit", {})),
-                   validation=dict(d.get("validation") or {}))
+                   validation=dict(d.get("validation") or {}),
+                   model=dict(d.get("model") or {}))
 
 
 class GreyBoxProblem:
     """Residuals and a batched forward-difference Jacobian of the output-error fit."""
 
     def __init__(self, prior: PlantParams, batch: Batch, dt: float, substeps: int,
-                 noise_k: float, prior_sigma: float, names: tuple[str, ...]) -> None:
+                 noise_k: float, prior_sigma: float, names: tuple[str, ...],
+                 lag0: float = 0.3) -> None:
         self.prior = prior
         self.batch = batch
         self.dt = dt
@@ -137,11 +159,14 @@ class GreyBoxProblem:
         self.x0 = np.zeros(len(names))
         self._cache: tuple[bytes, np.ndarray] | None = None
         self.n_sims = 0
+        self.lag0 = lag0
 
     def params_of(self, x: np.ndarray) -> PlantParams:
         """x: (n_par,) or (n_par, n_batch): log-ratios to the prior / additive offsets."""
         kw: dict[str, Any] = {}
         for k, n in enumerate(self.names):
+            if n == LAG_PARAM:
+                continue
             v = np.asarray(x[k], dtype=float)
             base = getattr(self.prior, n)
             val = base + v if n in LIN_PARAMS else base * np.exp(v)
@@ -152,7 +177,21 @@ class GreyBoxProblem:
         """Simulated Tc for each column of ``xs`` (n_par, n_batch) -> (n_steps, n_batch, n_runs)."""
         self.n_sims += xs.shape[1]
         p = self.params_of(xs)
-        return simulate_batch(p, self.batch.tc0, self.batch.current, self.dt, self.substeps)
+        if LAG_PARAM in self.names:
+            lag = self.lag_of(xs)
+            sim = simulate_lagged(p, lag, self.batch.tc0, self.batch.current, self.dt,
+                                  self.substeps)
+        else:
+            sim = simulate_batch(p, self.batch.tc0, self.batch.current, self.dt, self.substeps)
+        # a candidate far from the data may blow up the integrator: a large finite residual
+        # steers the solver back instead of stopping it
+        return np.nan_to_num(np.clip(sim, -1e3, 1e3), nan=1e3)
+
+    def lag_of(self, x: np.ndarray) -> Any:
+        """The sensor lag (s) of ``x`` (float, or (n_batch, 1) for a batch of columns)."""
+        v = np.asarray(x[self.names.index(LAG_PARAM)], dtype=float)
+        val = self.lag0 * np.exp(v)
+        return val[..., None] if val.ndim else float(val)
 
     def _resid_from_sim(self, sim: np.ndarray) -> np.ndarray:
         """(n_steps, [n_batch,] n_runs) -> data residuals (n_points, [n_batch]) in noise units."""
@@ -203,72 +242,28 @@ def free_run_rmse_mk(p: PlantParams, runs: list[dict[str, np.ndarray]], indices:
 
 def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
              holdout_fraction: float = 0.2, prior: PlantParams | str | None = None,
-             noise_k: float = 0.002, prior_sigma: float = 0.5, max_nfev: int = 40,
-             substeps: int | None = None) -> GreyBoxResult:
-    """Identify the three-node model of the module behind ``log``.
+             noise_k: float = 0.002, prior_sigma: float = 1.0, max_nfev: int = 40,
+             substeps: int | None = None, progress: Progress | None = None) -> GreyBoxResult:
+    """Identify a model of the module behind ``log`` by a structure and multi-start search
+    (:func:`tecctl.estimate.search.search`): nothing here reads the log's ``preset``.
 
     :param budget: fraction of the sweep's samples to fit on (contiguous run prefixes), or None
         for every training run.
-    :param seed: seeds the holdout and the segment choice.
-    :param holdout_fraction: fraction of runs held out for the free-run validation.
-    :param prior: preset name or parameters to start from (its junction, g_ca, alpha_ref and
-        temperature shapes are kept); default the log's ``preset``, else ``butterfly``.
+    :param seed: seeds the holdout, the segment choice and the perturbed starts.
+    :param holdout_fraction: fraction of runs held out for the free-run validation (the ranking
+        of the candidates and the verdict).
+    :param prior: an extra three-node start (preset name or parameters) beside the library's.
     :param noise_k: sensor noise (K) scaling the residuals (and the ``soft_l1`` knee at 3 sigma).
-    :param prior_sigma: width (log units) of the weak prior toward ``prior``.
+    :param prior_sigma: width (log units) of the weak prior toward each candidate's start.
+    :param max_nfev: evaluations of each refined fit (the screening uses a fraction).
+    :param progress: ``progress(stage, fraction)`` callback.
     """
-    t_start = time.perf_counter()
-    if prior is None:
-        prior = prior_preset(log.meta.get("preset"))
-    base = get_preset(prior) if isinstance(prior, str) else prior
-    dt = log.period
-    runs = log.runs()
-    segments, holdout = select_segments(runs, budget, seed, holdout_fraction, period=dt)
-    total = log.n_samples
-    used = sum(s.length for s in segments)
-    batch = make_batch(runs, segments)
-    ns = choose_substeps(base, dt) if substeps is None else substeps
-    names = (*LOG_PARAMS, *LIN_PARAMS)
-    problem = GreyBoxProblem(base, batch, dt, ns, noise_k, prior_sigma, names)
-    lo = np.array([-math.log(3.0)] * len(LOG_PARAMS) + [-5.0])
-    hi = -lo
-    sol = least_squares(problem.residuals, problem.x0, jac=problem.jacobian, bounds=(lo, hi),
-                        method="trf", loss="soft_l1", f_scale=3.0, x_scale="jac",
-                        max_nfev=max_nfev, xtol=1e-6, ftol=1e-5, verbose=VERBOSE)
-    x = sol.x
-    est = problem.params_of(x)
-    t_fit = time.perf_counter() - t_start
-    # the symmetry analysis frees alpha_ref (and g_ca when the family has one) on top of the fit
-    scale_names = ALL_PARAMS + (("g_ca",) if base.g_ca > 0 else ())
-    scale_problem = GreyBoxProblem(base, batch, dt, ns, noise_k, prior_sigma, scale_names)
-    ident = identifiability(problem, x, scale_problem)
-    resid = problem.residuals(x)[: batch.n_points] * noise_k
-    train_rmse = float(1e3 * np.sqrt(np.mean(resid**2)))
-    val = free_run_rmse_mk(est, runs, holdout, dt, ns)
-    est = replace(est, noise_k=float(np.clip(np.std(resid), 1e-4, 0.05)))
-    truth = truth_params(log)
-    errs = param_errors(est, truth) if truth is not None else None
-    at_bound = [n for n, v, a, b in zip(names, x, lo, hi, strict=True)
-                if v <= a + 1e-6 or v >= b - 1e-6]
-    fit = {
-        "method": "output-error least squares (scipy trf, soft_l1, f_scale 3 sigma), batched "
-                  "finite-difference Jacobian",
-        "initial_state": "Tc = first measured Tc; Tm, Th of the steady state holding it "
-                         "(holding current within HOLD_BRACKET_A, else at rest with I = 0) "
-                         "under the candidate parameters",
-        "prior": prior if isinstance(prior, str) else "custom",
-        "substeps": ns, "integration_dt_s": dt / ns,
-        "segments": [[s.run, s.length] for s in segments], "holdout_runs": holdout,
-        "n_samples_used": used, "n_samples_total": total,
-        "train_rmse_mk": train_rmse, "validation_rmse_truth_mk": val.get("truth"),
-        "nfev": int(sol.nfev), "status": int(sol.status), "message": str(sol.message),
-        "n_simulations": problem.n_sims, "fit_time_s": t_fit,
-        "total_time_s": time.perf_counter() - t_start, "at_bounds": at_bound,
-        "x": {n: float(v) for n, v in zip(names, x, strict=True)},
-    }
-    verdict = validation_verdict(val["measured"], sensor_noise_k(runs))
-    return GreyBoxResult(params=est, validation_rmse_mk=val["measured"],
-                         fraction_used=used / total, identifiability=ident, param_errors=errs,
-                         fit=fit, validation=verdict)
+    from tecctl.estimate.search import search
+
+    extra = None if prior is None else (get_preset(prior) if isinstance(prior, str) else prior)
+    return search(log, budget=budget, seed=seed, holdout_fraction=holdout_fraction,
+                  extra_start=extra, noise_k=noise_k, prior_sigma=prior_sigma,
+                  max_nfev=max_nfev, substeps=substeps, progress=progress)
 
 
 #: a model is validated when its held-out free-run RMSE is within this multiple of the noise
