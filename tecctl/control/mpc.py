@@ -62,7 +62,7 @@ from tecctl.control.registry import (
     register,
 )
 from tecctl.plant.params import PlantParams
-from tecctl.plant.threenode import make_rhs
+from tecctl.plant.statemodel import StateModel, as_state_model
 
 MPC_Q_DIST_W = 3e-4  # W/sqrt(s), steady state (the estimators' default is 3e-3)
 MPC_Q_BOOST = 100.0  # cap of the adaptive amplitude scale
@@ -127,7 +127,8 @@ class MpcController(Controller):
         so turn it off there (the heat-load state then absorbs a current offset, more slowly).
     """
 
-    def __init__(self, params: PlantParams, estimator: StateEstimator, name: str = "mpc",
+    def __init__(self, params: PlantParams | StateModel, estimator: StateEstimator,
+                 name: str = "mpc",
                  dt: float = 0.01, limit_a: float = 1.5, blocks: tuple[int, ...] = DEFAULT_BLOCKS,
                  rho: float = 2e-5, terminal: float = 3.0, plan_offset: bool = True) -> None:
         super().__init__()
@@ -141,8 +142,11 @@ class MpcController(Controller):
         self.terminal = terminal
         self.plan_offset = plan_offset
         self.state = estimator
-        self._rhs = make_rhs(params)
-        self.q0, self.ta = float(params.q_laser), float(params.t_amb)
+        # any n-state model of the protocol (state 0 measured); a PlantParams is the three-node one
+        model = as_state_model(params)
+        self._rhs = model.rhs
+        self.nx = model.n_states
+        self.q0, self.ta = float(model.q_laser), float(model.t_amb)
         # difference operator of the moves: (D u)_k = u_k - u_{k-1}, u_{-1} the last command
         d = np.eye(self.n) - np.eye(self.n, k=-1)
         self._dtd = rho * (d.T @ d)
@@ -162,20 +166,20 @@ class MpcController(Controller):
 
     def _model(self, x: np.ndarray, u_lin: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(J, f0, g1, g2) at state x (tc, tm, th, qd): the state Jacobian at ``u_lin``, the drift
-        f(x, 0) and the input term g(u) = g1·u + g2·u² (3-vectors)."""
-        tc, tm, th, qd = (float(v) for v in x)
+        """(J, f0, g1, g2) at state x (the model's n states, then qd): the state Jacobian at
+        ``u_lin``, the drift f(x, 0) and the input term g(u) = g1·u + g2·u² (n-vectors)."""
+        nx = self.nx
+        qd = float(x[nx])
         e = 1e-4
         lim = self.limit
-        tcs = np.array([tc, tc + e, tc, tc, tc, tc, tc])
-        tms = np.array([tm, tm, tm + e, tm, tm, tm, tm])
-        ths = np.array([th, th, th, th + e, th, th, th])
-        us = np.array([u_lin, u_lin, u_lin, u_lin, -lim, 0.0, lim])
-        r = np.array(self._rhs(tcs, tms, ths, us, self.q0 + qd, self.ta))  # (3, 7)
-        jac = (r[:, 1:4] - r[:, :1]) / e
-        f0 = r[:, 5]
-        g1 = (r[:, 6] - r[:, 4]) / (2.0 * lim)
-        g2 = (r[:, 6] + r[:, 4] - 2.0 * f0) / (2.0 * lim * lim)
+        xs = np.repeat(np.asarray(x[:nx], dtype=float)[:, None], nx + 4, axis=1)
+        xs[np.arange(nx), np.arange(1, nx + 1)] += e
+        us = np.array([u_lin] * (nx + 1) + [-lim, 0.0, lim])
+        r = np.asarray(self._rhs(xs, us, self.q0 + qd, self.ta))  # (nx, nx + 4)
+        jac = (r[:, 1:nx + 1] - r[:, :1]) / e
+        f0 = r[:, nx + 2]
+        g1 = (r[:, nx + 3] - r[:, nx + 1]) / (2.0 * lim)
+        g2 = (r[:, nx + 3] + r[:, nx + 1] - 2.0 * f0) / (2.0 * lim * lim)
         return jac, f0, g1, g2
 
     def plan(self, setpoint: float) -> np.ndarray:
@@ -196,8 +200,8 @@ class MpcController(Controller):
         gk = g1[None, :] + 2.0 * g2[None, :] * ub[:, None]  # g'(ū_k), (n, 3)
         off = f0[None, :] + g1[None, :] * ub[:, None] + g2[None, :] * (ub * ub)[:, None] - gk * ub[:, None]
         n = self.n
-        z = np.zeros(3)
-        sens = np.zeros((3, n))
+        z = np.zeros(self.nx)
+        sens = np.zeros((self.nx, n))
         y_free = np.empty(n)
         gam = np.empty((n, n))
         for k in range(n):
