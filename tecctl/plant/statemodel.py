@@ -183,8 +183,10 @@ class LtiModel:
         """Modal states (n, *shape of tc) of the steady state that holds ``y = tc``: the holding
         current solves a quadratic; where none is real, the current nearest to it and the
         remainder put on the slowest mode."""
-        return lti_settled(np.asarray(self.lam), np.asarray(self.b0), np.asarray(self.b1),
-                           np.asarray(self.b2), np.asarray(tc, dtype=float))
+        tc = np.asarray(tc, dtype=float)
+        lam, b0, b1, b2 = (np.asarray(v, dtype=float).reshape((-1,) + (1,) * tc.ndim)
+                           for v in (self.lam, self.b0, self.b1, self.b2))
+        return lti_settled(lam, b0, b1, b2, tc)
 
     def start_state(self, tc: float, current: float = 0.0) -> np.ndarray:
         z = self.settled_modes(np.asarray([tc]))[:, 0]
