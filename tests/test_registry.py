@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from tecctl.cli import app
 from tecctl.control import registry
-from tecctl.control.build import build_controller
+from tecctl.control.build import build_controller, choose_auto
 from tecctl.control.controllers import PidController
 from tecctl.control.estimated import EstimatedHybridController, FilteredController
 from tecctl.control.loop import run_closed_loop
@@ -75,7 +75,7 @@ def test_every_name_builds_from_its_declared_needs_and_only_those(name: str) -> 
     assert s.name == name and s.description
     full = full_resources()
     ctrl = build_controller(name, full)
-    assert ctrl.name == name
+    assert ctrl.name == (choose_auto(full)[0] if name == registry.AUTO else name)
     ctrl.reset(25.0, 0.1)
     u = ctrl.update(25.5, 25.0, 0.1, 0.01)
     assert np.isfinite(u) and abs(u) <= 1.5
@@ -153,11 +153,17 @@ def test_cli_asks_the_registry_what_is_needed(tmp_path: Path) -> None:
                               "--json"])
     assert res.exit_code == 0, res.output
     for name, option in (("mpc", "--model"), ("physfeat+pid", "--model"),
-                         ("ridge+pid", "--model"), ("autotuned-pid", "--gains")):
+                         ("ridge+pid", "--model")):
         res = runner.invoke(app, ["control", "-c", name, "--driver", "mecom", "--port",
                                   "/dev/null-none"])
         assert res.exit_code == 2 and res.stderr.startswith("error:"), res.output
         assert option in res.stderr and "Traceback" not in res.output
+    # autotuned-pid without --gains tunes on the driver in use, a board too (said first): here
+    # the board's port does not open, a driver error
+    res = runner.invoke(app, ["control", "-c", "autotuned-pid", "--driver", "mecom", "--port",
+                              "/dev/null-none"])
+    assert res.exit_code == 3 and "Traceback" not in res.output, res.output
+    assert "on the board (mecom)" in res.stderr and "error:" in res.stderr
 
 
 def short_step(tmp_path: Path) -> Path:
