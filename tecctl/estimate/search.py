@@ -13,10 +13,12 @@ third-party driver or a board is identified the same way.
    symmetry, see :mod:`tecctl.estimate.greybox`) is fitted in log space within a wide physical
    range (:data:`PHYSICAL_RANGES`), not around one preset.
 2. **Screening, then refinement.** Each candidate gets a short fit (``screen_nfev``); all are
-   ranked by their held-out free-run RMSE (runs never fitted on; the first
-   :data:`SCREEN_HOLDOUT_S` of each, for speed); the best two are refined to
-   ``max_nfev``, with one more start perturbed from the best (seeded). The best held-out error
-   wins.
+   ranked by their held-out free-run RMSE (whole runs never fitted on); the best two are refined
+   to ``max_nfev``, with one more start perturbed from the best (seeded). Beside them, the
+   single-topology fit this search replaced (:func:`fit_narrow`: each datasheet set with its own
+   junction, ±log 3, a tighter prior) is a candidate too, so that the search never does worse
+   than it on the library's own packages (9 s of data do not pin the wide ranges down). The
+   best held-out error of the refined and narrow fits wins.
 3. **Verdict.** ``ok`` iff that error is within 3x the sensor noise estimated from the data
    (:func:`tecctl.estimate.greybox.validation_verdict`).
 4. **Fallback.** Where no physical structure validates, a continuous-time LTI model in modal form
@@ -49,7 +51,12 @@ from tecctl.estimate.greybox import (
     sensor_noise_k,
     validation_verdict,
 )
-from tecctl.estimate.greybox_analysis import identifiability, param_errors, truth_params
+from tecctl.estimate.greybox_analysis import (
+    LOG_PARAMS,
+    identifiability,
+    param_errors,
+    truth_params,
+)
 from tecctl.estimate.segments import Batch, Segment, make_batch, select_segments
 from tecctl.log.loader import SweepLog
 from tecctl.plant.freerun import choose_substeps, simulate_batch
@@ -75,7 +82,12 @@ AMBIENT_RANGE_K = 5.0  # the ambient offset, additive (K)
 STRAY_OFF_W_PER_K = 1e-6  # g_ch of a structure without the stray path (fixed)
 G_CA_START = 1e-3  # a start whose g_ca is zero starts here (log space)
 LAG_START_S = 0.2
-SCREEN_HOLDOUT_S = 40.0  # the screening ranks on the first 40 s of each held-out run
+#: the single-topology fit the search replaced, kept as candidates so the search is never worse
+#: than it on the library's own packages: each datasheet set with its junction and g_ca, every
+#: parameter within ±log 3 of it, a prior of this width (log units)
+NARROW_STARTS = ("butterfly", "paper")
+NARROW_BOUND_LOG = math.log(3.0)
+NARROW_PRIOR_SIGMA = 0.5
 
 #: the library's starts: datasheet sets, each only a starting point
 STARTS: dict[str, PlantParams] = {
@@ -117,7 +129,6 @@ class Data:
     batch: Batch  # training segments
     holdout: list[int]
     val_batch: Batch | None  # held-out runs, whole
-    screen_batch: Batch | None  # held-out run prefixes (the screening's cheaper ranking)
     dt: float
     noise_k: float  # residual scale
     segments: list[Segment]
@@ -209,9 +220,9 @@ def _substeps(p: PlantParams, dt: float) -> int:
         return max(1, math.ceil(dt / 0.01))
 
 
-def _validate(model: StateModel, data: Data, screen: bool = False
-              ) -> tuple[float, float | None]:
-    batch = data.screen_batch if screen else data.val_batch
+def _validate(model: StateModel, data: Data) -> tuple[float, float | None]:
+    """(free-run RMSE over the whole held-out runs, the same against the true Tc) in mK."""
+    batch = data.val_batch
     if batch is None:
         return float("nan"), None
     sim = simulate_model(model, batch, data.dt)
@@ -238,11 +249,39 @@ def fit_physical(data: Data, st: Structure, start_name: str, start: PlantParams,
     est = replace(problem.params_of(sol.x), noise_k=float(np.clip(np.std(resid), 1e-4, 0.05)))
     model: StateModel = (LaggedSensorModel(est, float(problem.lag_of(sol.x))) if st.lag
                          else ThreeNodeModel(est))
-    val, val_truth = _validate(model, data, screen=stage == "screen")
+    val, val_truth = _validate(model, data)
     at_bounds = tuple(n for n, v, a, b in zip(names, sol.x, lo, hi, strict=True)
                       if v <= a + 1e-6 or v >= b - 1e-6)
     return Candidate(label=f"{st.name}/{start_name}", structure=st.serving_name,
                      start=start_name, model=model, x=sol.x,
+                     train_rmse_mk=float(1e3 * np.sqrt(np.mean(resid**2))),
+                     validation_rmse_mk=val, validation_truth_mk=val_truth, nfev=int(sol.nfev),
+                     stage=stage, problem=problem, at_bounds=at_bounds, message=str(sol.message))
+
+
+def fit_narrow(data: Data, start_name: str, start: PlantParams, nfev: int,
+               stage: str = "narrow") -> Candidate:
+    """The single-topology fit the search replaced: ``start``'s own junction, stray path and
+    g_ca, every parameter of :data:`LOG_PARAMS` within ±log 3 of it (the ambient ±5 K), a prior
+    of :data:`NARROW_PRIOR_SIGMA` toward it."""
+    names = (*LOG_PARAMS, *LIN_PARAMS)
+    ns = _substeps(start, data.dt)
+    problem = GreyBoxProblem(start, data.batch, data.dt, ns, data.noise_k, NARROW_PRIOR_SIGMA,
+                             names)
+    lo = np.array([-NARROW_BOUND_LOG] * len(LOG_PARAMS) + [-AMBIENT_RANGE_K] * len(LIN_PARAMS))
+    hi = -lo
+    with np.errstate(all="ignore"):
+        sol = least_squares(problem.residuals, problem.x0, jac=problem.jacobian, bounds=(lo, hi),
+                            method="trf", loss="soft_l1", f_scale=3.0, x_scale="jac",
+                            max_nfev=nfev, xtol=1e-6, ftol=1e-5, verbose=VERBOSE)
+        resid = problem.residuals(sol.x)[: data.batch.n_points] * data.noise_k
+    est = replace(problem.params_of(sol.x), noise_k=float(np.clip(np.std(resid), 1e-4, 0.05)))
+    model = ThreeNodeModel(est)
+    val, val_truth = _validate(model, data)
+    at_bounds = tuple(n for n, v, a, b in zip(names, sol.x, lo, hi, strict=True)
+                      if v <= a + 1e-6 or v >= b - 1e-6)
+    return Candidate(label=f"narrow-junction-{start.junction}/{start_name}",
+                     structure=model.structure, start=start_name, model=model, x=sol.x,
                      train_rmse_mk=float(1e3 * np.sqrt(np.mean(resid**2))),
                      validation_rmse_mk=val, validation_truth_mk=val_truth, nfev=int(sol.nfev),
                      stage=stage, problem=problem, at_bounds=at_bounds, message=str(sol.message))
@@ -330,11 +369,21 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
     segments, holdout = select_segments(runs, budget, seed, holdout_fraction, period=dt)
     val_batch = (make_batch(runs, [Segment(k, len(runs[k]["t_s"])) for k in holdout])
                  if holdout else None)
-    screen_len = max(2, round(SCREEN_HOLDOUT_S / dt))
-    screen_batch = (make_batch(runs, [Segment(k, min(screen_len, len(runs[k]["t_s"])))
-                                      for k in holdout]) if holdout else None)
     data = Data(runs=runs, batch=make_batch(runs, segments), holdout=holdout, val_batch=val_batch,
-                screen_batch=screen_batch, dt=dt, noise_k=noise_k, segments=segments)
+                dt=dt, noise_k=noise_k, segments=segments)
+    timing: dict[str, float] = {}
+    t_stage = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal t_stage
+        now = time.perf_counter()
+        timing[stage] = round(now - t_stage, 3)
+        t_stage = now
+
+    # the single-topology fit the search replaced, from each datasheet set: the search never
+    # ranks below it
+    narrow = [fit_narrow(data, name, STARTS[name], max_nfev) for name in NARROW_STARTS]
+    lap("narrow")
     starts = dict(STARTS)
     if extra_start is not None:
         starts["given"] = extra_start
@@ -345,7 +394,9 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
     for k, (st, name, p) in enumerate(jobs):
         report("screen", k / len(jobs))
         screened.append(fit_physical(data, st, name, p, screen_nfev, prior_sigma, "screen"))
+    # ranked on the whole held-out runs, as the refined candidates are
     screened.sort(key=_key)
+    lap("screen")
     # refine the best n_refine candidates and one perturbed from the best (seeded)
     refined: list[Candidate] = []
     rng = np.random.default_rng(seed)
@@ -360,10 +411,12 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
         r = fit_physical(data, st, c.start, p, max_nfev, prior_sigma,
                          "refine" if k < n_refine else "refine-perturbed", x0=x0)
         refined.append(r)
-    # only the refined candidates were validated on the whole held-out runs: one of them wins
-    refined.sort(key=_key)
-    best_phys = refined[0]
-    physical = refined + screened
+    lap("refine")
+    # every candidate was validated on the whole held-out runs; a refined or a narrow one wins
+    # (a screened one is a refined one's start)
+    final = sorted(refined + narrow, key=_key)
+    best_phys = final[0]
+    physical = final + screened
     noise_data = sensor_noise_k(runs)
     verdict = validation_verdict(best_phys.validation_rmse_mk, noise_data)
     fallback: list[Candidate] = []
@@ -386,12 +439,15 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
             except (ValueError, np.linalg.LinAlgError):
                 continue
         fallback.sort(key=_key)
+        lap("fallback")
         if fallback and _key(fallback[0]) < _key(best_phys):
             serving = fallback[0]
             verdict = validation_verdict(serving.validation_rmse_mk, noise_data)
     report("analysis", 0.0)
     result = _result(log, data, best_phys, serving, physical, fallback, verdict, budget,
                      prior_sigma, t_start)
+    lap("analysis")
+    result.fit["stage_time_s"] = timing
     report("done", 1.0)
     return result
 
@@ -404,9 +460,11 @@ def _result(log: SweepLog, data: Data, best: Candidate, serving: Candidate,
     est = best.model.params if isinstance(best.model, (ThreeNodeModel, LaggedSensorModel)) else None
     assert est is not None
     names = problem.names
+    # g_ca only where the candidate has that path (a zero g_ca has no log-space direction)
     scale_names = tuple(n for n in (*ALL_PARAMS, "g_ca", *((LAG_PARAM,) if LAG_PARAM in names
-                                                           else ())) if n != "g_ch"
-                        or "g_ch" in names)
+                                                           else ()))
+                        if (n != "g_ch" or "g_ch" in names)
+                        and (n != "g_ca" or problem.prior.g_ca > 0))
     scale_problem = GreyBoxProblem(problem.prior, data.batch, data.dt, problem.substeps,
                                    data.noise_k, prior_sigma, scale_names, lag0=problem.lag0)
     with np.errstate(all="ignore"):
