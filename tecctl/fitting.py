@@ -14,6 +14,7 @@ surrogate, ``accept`` (when a spec is given), ``done``.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -22,6 +23,9 @@ from typing import Any
 
 from tecctl.errors import ConfigError
 
+#: ``TECCTL_GREYBOX_SEARCH=quick``: the grey-box search's narrow candidates only (the test
+#: suite's many fits on the library's presets); unset or anything else: the full search
+GREYBOX_SEARCH_ENV = "TECCTL_GREYBOX_SEARCH"
 MODEL_CHOICES = ("arxk", "arx", "ridge", "pinn", "physfeat", "nn", "both")
 
 #: ``progress(stage, fraction)``: the stage's name (see the module docstring) and how far it is,
@@ -265,8 +269,11 @@ def identify_greybox(sweep: Any, fraction: float, seed: int, warnings: list[str]
     from tecctl.estimate.greybox import identify
 
     t0 = time.perf_counter()
+    # the structure search by default; ``quick`` (narrow candidates only) for the test suite
+    quick = os.environ.get(GREYBOX_SEARCH_ENV, "").strip().lower() == "quick"
     try:
-        res = identify(sweep, budget=None if fraction >= 1.0 else fraction, seed=seed)
+        res = identify(sweep, budget=None if fraction >= 1.0 else fraction, seed=seed,
+                       quick=quick)
     except (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError) as exc:
         warnings.append(f"grey-box identification failed ({exc}); stored none")
         return None, {"ok": False, "error": str(exc)}
@@ -291,5 +298,6 @@ def identify_greybox(sweep: Any, fraction: float, seed: int, warnings: list[str]
             "unidentifiable_directions", []),
         "at_bounds": fit.get("at_bounds", []), "param_errors": res.param_errors,
         "params": res.params.to_dict(), "fit_time_s": took,
+        "structure": res.structure, "search": "quick" if quick else "full",
     }
     return res.to_dict(), report

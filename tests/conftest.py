@@ -12,7 +12,11 @@ import pytest
 TERMINAL = {"COLUMNS": "120", "LINES": "40", "TERM": "dumb", "NO_COLOR": "1"}
 # No test writes a calibration record (./tecctl.db) or runs acceptance unless it asks to
 # (tests/test_db.py, tests/test_batch.py pass --db / --accept or set these themselves).
-RECORD_OFF = {"TECCTL_DB": "none", "TECCTL_ACCEPT": "none"}
+RECORD_OFF = {"TECCTL_DB": "none", "TECCTL_ACCEPT": "none",
+              # the CLI fits of the suite run the grey-box search's quick form (narrow candidates
+              # only); the search itself is tested by tests/test_greybox.py and the slow
+              # tests/test_identify_search.py, which call it directly
+              "TECCTL_GREYBOX_SEARCH": "quick"}
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -345,11 +345,11 @@ def controller_resources(names: list[str], model: Path | None, estimator: str | 
             res.tuning = tune_on_driver(make_driver(), preset if simulated else None, module)
     if AUTO in names:  # it runs mpc on a validated model, else a PID: whatever is at hand
         if model is not None and res.greybox is None:
+            from tecctl.control.resources import attach_greybox
             from tecctl.surrogate.artifact import load_greybox
 
             try:
-                found = load_greybox(model)
-                res.greybox, res.greybox_validation = found.params, dict(found.validation)
+                attach_greybox(res, load_greybox(model))
             except ConfigError as exc:
                 err_console.print(f"[dim]auto: {exc}[/]", highlight=False)
         if gains is not None and res.tuning is None:

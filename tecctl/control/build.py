@@ -50,7 +50,7 @@ def build_controller(name: str, resources: ControllerResources) -> Controller:
         if own not in s.estimators:
             raise ConfigError(f"controller {name!r} filters with its own "
                               f"{'/'.join(s.estimators)}; it does not take --estimator {kind}")
-        params = resources.greybox if s.estimator_model == GREYBOX else resources.oracle
+        params = resources.serving_model if s.estimator_model == GREYBOX else resources.oracle
         assert params is not None  # checked above
         state = StateEstimate(own, params, **resources.noise.merged_over(s.noise).kwargs())
         ctrl = s.build(resources, state)
@@ -60,8 +60,9 @@ def build_controller(name: str, resources: ControllerResources) -> Controller:
     ctrl = s.build(resources, None)
     if kind is None:
         return ctrl
-    assert resources.greybox is not None  # checked above
-    return FilteredController(ctrl, StateEstimate(kind, resources.greybox,
+    serving = resources.serving_model
+    assert serving is not None  # checked above
+    return FilteredController(ctrl, StateEstimate(kind, serving,
                                                   **resources.noise.kwargs()))
 
 

@@ -45,8 +45,10 @@ from tecctl.control.registry import (
     StateEstimator,
     register,
 )
+from tecctl.errors import ConfigError
 from tecctl.estimate.kalman import EkfEstimator, UkfEstimator, make_estimator
 from tecctl.plant.params import PlantParams
+from tecctl.plant.statemodel import LaggedSensorModel, StateModel, ThreeNodeModel, as_state_model
 from tecctl.plant.threenode import make_stepper, rest_hidden, time_constants
 
 ESTIMATED_CONTROLLERS = tuple(f"{kind}+ff+pid" for kind in ESTIMATORS)
@@ -61,16 +63,26 @@ def settled_hidden(params: PlantParams, tc: float, current: float) -> tuple[floa
 
 
 class StateEstimate:
-    """An estimator bound to a controller: reset at the loop's start, stepped once per cycle."""
+    """An estimator bound to a controller: reset at the loop's start, stepped once per cycle.
 
-    def __init__(self, kind: str, params: PlantParams, **noise: Any) -> None:
+    ``params``: the three-node parameters, or any serving model of the protocol (a sensor-lagged
+    network, the LTI fallback); :attr:`model` is it through the protocol."""
+
+    def __init__(self, kind: str, params: PlantParams | StateModel, **noise: Any) -> None:
         self.kind = kind
         self.params = params
+        self.model = as_state_model(params)
         self.est: Estimator = make_estimator(kind, params, **noise)
+        # where the physical nodes sit in the state, for the hidden-node diagnostics
+        self._nodes = ((1, 2) if isinstance(self.model, ThreeNodeModel) else
+                       (2, 3) if isinstance(self.model, LaggedSensorModel) else None)
 
     def reset(self, measurement: float, current: float) -> None:
-        tm, th = settled_hidden(self.params, measurement, current)
-        self.est.reset(measurement, tm, th)
+        if isinstance(self.model, ThreeNodeModel):
+            tm, th = settled_hidden(self.model.params, measurement, current)
+            self.est.reset(measurement, tm, th)
+        else:  # the model's own settled state at the measurement
+            self.est.reset(measurement, current=current)
 
     def step(self, measurement: float, current: float, dt: float) -> float:
         """Filter this cycle's measurement; returns the filtered Tc."""
@@ -78,13 +90,17 @@ class StateEstimate:
 
     @property
     def x(self) -> np.ndarray:
-        """The posterior (Tc, Tm, Th in °C, q_dist in W), shape (4,)."""
+        """The posterior: (Tc, Tm, Th in °C, q_dist in W), shape (4,), on the three-node model;
+        the model's n states then q_dist, shape (n + 1,), on another."""
         return self.est.x
 
     def diagnostics(self) -> dict[str, float]:
         x = self.est.x
-        return {"tc_est": float(x[0]), "tm_est": float(x[1]), "th_est": float(x[2]),
-                "q_dist_w": float(x[3])}
+        out = {"tc_est": float(x[0])}
+        if self._nodes is not None:  # the mid and hot nodes, scored against the true ones on sim
+            out.update(tm_est=float(x[self._nodes[0]]), th_est=float(x[self._nodes[1]]))
+        out["q_dist_w"] = float(x[-1])
+        return out
 
 
 class GreyBoxRateModel(RateModel):
@@ -146,7 +162,14 @@ class EstimatedHybridController(HybridController):
                  dt: float = 0.01, horizon_s: float | None = None) -> None:
         self.state = state
         limit = (gains or Gains()).limit_a
-        super().__init__(GreyBoxRateModel(state.params, state, dt, limit, horizon_s),
+        params = state.params
+        if not isinstance(params, PlantParams):  # its feedforward steps the three-node network
+            if isinstance(params, ThreeNodeModel):
+                params = params.params
+            else:
+                raise ConfigError(f"{state.kind}+ff+pid needs a three-node model; the validated "
+                                  f"model is {params.structure} (run `-c mpc` or `-c auto`)")
+        super().__init__(GreyBoxRateModel(params, state, dt, limit, horizon_s),
                          f"{state.kind}+ff+pid", gains, dt=dt)
 
     def reset(self, measurement: float, current: float) -> None:

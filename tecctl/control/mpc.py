@@ -415,7 +415,7 @@ class MpcController(Controller):
         return self.u_cmd
 
 
-def mpc_estimator(params: PlantParams, kind: str = "ekf",
+def mpc_estimator(params: PlantParams | StateModel, kind: str = "ekf",
                   noise: NoiseOptions = NoiseOptions()) -> StateEstimate:
     """The MPC's default estimator: ``kind`` over ``params`` with :data:`MPC_NOISE` under
     ``noise``."""

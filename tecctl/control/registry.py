@@ -40,6 +40,7 @@ if TYPE_CHECKING:
     from tecctl.control.base import Controller, Gains
     from tecctl.control.tuning import TuneResult
     from tecctl.plant.params import PlantParams
+    from tecctl.plant.statemodel import StateModel
 
 #: surrogate variants of ``tecctl fit`` (tecctl.surrogate.features.VARIANTS and
 #: tecctl.surrogate.efficient.EFFICIENT_VARIANTS; a test keeps the two in step), each of which
@@ -115,7 +116,10 @@ class ControllerResources:
     fields a given controller needs.
 
     :param surrogates: ``tecctl fit`` predictors by variant (``"pinn"``, ``"nn"``, …).
-    :param greybox: the identified three-node model (also what every estimator filters with).
+    :param greybox: the identified three-node parameters (the best physical fit).
+    :param greybox_model: the model that validated and serves the MPC and every estimator
+        (:meth:`tecctl.estimate.greybox.GreyBoxResult.state_model`: three-node, sensor-lagged or
+        LTI); None: :attr:`greybox` serves (parameters handed in directly, an old artifact).
     :param greybox_validation: its validation verdict (``GreyBoxResult.validation``) when it
         came from a ``tecctl fit`` artifact ({} for one written before verdicts existed: not
         validated); None for parameters handed in directly (a test, a benchmark), trusted.
@@ -130,6 +134,7 @@ class ControllerResources:
 
     surrogates: dict[str, Any] = field(default_factory=dict)
     greybox: PlantParams | None = None
+    greybox_model: StateModel | None = None
     greybox_validation: dict[str, Any] | None = None
     tuning: TuneResult | None = None
     oracle: PlantParams | None = None
@@ -154,6 +159,12 @@ class ControllerResources:
         return str(self.greybox_validation.get(
             "reason", "no validation verdict (a model fitted before verdicts existed)"))
 
+    @property
+    def serving_model(self) -> PlantParams | StateModel | None:
+        """What the model-based controllers and the estimators run on: :attr:`greybox_model`,
+        else :attr:`greybox` (a PlantParams: the three-node path, unchanged)."""
+        return self.greybox_model if self.greybox_model is not None else self.greybox
+
     def provides(self) -> set[str]:
         """The requirements these resources meet."""
         have = {surrogate_need(v) for v in self.surrogates}
@@ -168,11 +179,12 @@ class StateEstimator(Protocol):
     start and stepped once per cycle by that controller, its only user."""
 
     kind: str
-    params: PlantParams
+    params: PlantParams | StateModel
 
     @property
     def x(self) -> np.ndarray:
-        """The posterior (Tc, Tm, Th in °C, q_dist in W), shape (4,)."""
+        """The posterior: the model's n states (Tc, Tm, Th on the three-node model), then q_dist
+        (W), shape (n + 1,)."""
 
     def reset(self, measurement: float, current: float) -> None: ...
 

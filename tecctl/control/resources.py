@@ -72,6 +72,16 @@ def load_model_resources(needs: set[str], model: Path | None, estimator: str | N
     if GREYBOX in needs:
         from tecctl.surrogate.artifact import load_greybox
 
-        found = load_greybox(model)
-        res.greybox, res.greybox_validation = found.params, dict(found.validation)
+        attach_greybox(res, load_greybox(model))
     return res
+
+
+def attach_greybox(res: ControllerResources, found: Any) -> None:
+    """Put a stored identification (a :class:`~tecctl.estimate.greybox.GreyBoxResult`) into
+    ``res``: its three-node parameters, the model that serves (what validated: three-node,
+    sensor-lagged or LTI) and its verdict; a malformed serving model is a ConfigError."""
+    res.greybox, res.greybox_validation = found.params, dict(found.validation)
+    try:
+        res.greybox_model = found.state_model() if found.model else None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"malformed serving model in the greybox entry ({exc})") from None

@@ -243,7 +243,8 @@ def free_run_rmse_mk(p: PlantParams, runs: list[dict[str, np.ndarray]], indices:
 def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
              holdout_fraction: float = 0.2, prior: PlantParams | str | None = None,
              noise_k: float = 0.002, prior_sigma: float = 1.0, max_nfev: int = 40,
-             substeps: int | None = None, progress: Progress | None = None) -> GreyBoxResult:
+             substeps: int | None = None, progress: Progress | None = None,
+             quick: bool = False) -> GreyBoxResult:
     """Identify a model of the module behind ``log`` by a structure and multi-start search
     (:func:`tecctl.estimate.search.search`): nothing here reads the log's ``preset``.
 
@@ -257,13 +258,14 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
     :param prior_sigma: width (log units) of the weak prior toward each candidate's start.
     :param max_nfev: evaluations of each refined fit (the screening uses a fraction).
     :param progress: ``progress(stage, fraction)`` callback.
+    :param quick: the narrow candidates only (see :func:`tecctl.estimate.search.search`).
     """
     from tecctl.estimate.search import search
 
     extra = None if prior is None else (get_preset(prior) if isinstance(prior, str) else prior)
     return search(log, budget=budget, seed=seed, holdout_fraction=holdout_fraction,
                   extra_start=extra, noise_k=noise_k, prior_sigma=prior_sigma,
-                  max_nfev=max_nfev, substeps=substeps, progress=progress)
+                  max_nfev=max_nfev, substeps=substeps, progress=progress, quick=quick)
 
 
 #: a model is validated when its held-out free-run RMSE is within this multiple of the noise

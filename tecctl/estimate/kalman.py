@@ -1,9 +1,18 @@
-"""Kalman estimators of the hidden nodes over an identified three-node model.
+"""Kalman estimators of the hidden nodes over an identified model.
 
-State ``x = [Tc, Tm, Th, q_dist]`` (°C, °C, °C, W): the three node temperatures and a slowly
-varying heat-load disturbance on the cold node (a random walk added to the model's ``q_laser``),
-which removes the steady-state offset a wrong heat load or ambient would leave. Measurement:
-``Tc``. Input: the TEC current (A, positive heats the cold side) held over the last period.
+State ``x = [Tc, Tm, Th, q_dist]`` (°C, °C, °C, W) on the three-node model: the three node
+temperatures and a slowly varying heat-load disturbance on the cold node (a random walk added to
+the model's ``q_laser``), which removes the steady-state offset a wrong heat load or ambient
+would leave. Measurement: ``Tc``. Input: the TEC current (A, positive heats the cold side) held
+over the last period.
+
+Any other model of the protocol (:class:`tecctl.plant.statemodel.StateModel`: a sensor-lagged
+network, the data-driven LTI fallback) is filtered the same way with ``n_states + 1`` states:
+its n states (state 0 measured) and the disturbance on its load input (W on a physical model,
+an input offset in A on the LTI one). Per-node settings given for three nodes are extended to n
+by repeating the last node's (``q_temp_k``) or the hidden nodes' (``p0_std``). The three-node
+model keeps its float RK4 step (bit-identical to before); the others step ``rhs`` by RK4 with
+enough substeps for their fastest mode.
 
 Both filters share the model (one RK4 step of :func:`tecctl.plant.dynamics.make_rk4` per call,
 on Python floats) and the noise model:
@@ -46,6 +55,7 @@ from filterpy.kalman import unscented_transform as _ut
 
 from tecctl.plant.dynamics import make_rk4
 from tecctl.plant.params import PlantParams
+from tecctl.plant.statemodel import StateModel, ThreeNodeModel, as_state_model
 from tecctl.plant.states import rest_hidden
 
 DEFAULT_MEAS_STD_K = 0.002
@@ -71,6 +81,52 @@ def make_step4(p: PlantParams) -> Step4:
     return f
 
 
+Step = Callable[[np.ndarray, float, float], np.ndarray]
+
+
+def make_model_step(model: StateModel) -> Step:
+    """``f(x, current, dt) -> x``: RK4 over ``model.rhs`` for the state ``x`` of shape
+    (n_states + 1,) (the disturbance last, added to the load input and carried unchanged), with
+    substeps so that each is within RK4's accuracy on the fastest mode at rest."""
+    n = model.n_states
+    q0, ta = float(model.q_laser), float(model.t_amb)
+    x0 = model.start_state(ta, 0.0)
+    eps = 1e-5
+    jac = np.empty((n, n))
+    for k in range(n):
+        d = np.zeros(n)
+        d[k] = eps
+        jac[:, k] = (model.rhs(x0 + d, 0.0, q0, ta) - model.rhs(x0 - d, 0.0, q0, ta)) / (2 * eps)
+    with np.errstate(all="ignore"):
+        rate = float(np.max(np.abs(np.linalg.eigvals(jac)), initial=0.0))
+    rate = rate if math.isfinite(rate) else 1e3
+    rhs = model.rhs
+
+    def f(x: np.ndarray, i: float, dt: float) -> np.ndarray:
+        z = np.asarray(x[:n], dtype=float)
+        q = q0 + float(x[n])
+        m = max(1, math.ceil(dt * rate / 0.5))  # h·|λ| <= 0.5
+        h = dt / m
+        for _ in range(m):
+            k1 = rhs(z, i, q, ta)
+            k2 = rhs(z + 0.5 * h * k1, i, q, ta)
+            k3 = rhs(z + 0.5 * h * k2, i, q, ta)
+            k4 = rhs(z + h * k3, i, q, ta)
+            z = z + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        return np.array([*z, x[n]])
+
+    return f
+
+
+def _per_state(values: tuple[float, ...], n: int, keep_last: bool) -> tuple[float, ...]:
+    """Settings given for the three-node layout, sized to ``n`` nodes: the node values (the
+    last one repeated or cut), then the disturbance's when ``keep_last``."""
+    nodes, tail = (values[:-1], values[-1:]) if keep_last else (values, ())
+    if len(nodes) >= n:
+        return (*nodes[:n], *tail)
+    return (*nodes, *([nodes[-1]] * (n - len(nodes))), *tail)
+
+
 def _sym_pd(p: np.ndarray) -> np.ndarray:
     p = 0.5 * (p + p.T)
     p[np.diag_indices_from(p)] += P_EPS
@@ -82,10 +138,10 @@ class _Estimator:
 
     kind = "base"
 
-    def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
-                 q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
+    def __init__(self, params: PlantParams | StateModel, meas_std_k: float = DEFAULT_MEAS_STD_K,
+                 q_temp_k: tuple[float, ...] = DEFAULT_Q_TEMP_K,
                  q_dist_w: float = DEFAULT_Q_DIST_W,
-                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
+                 p0_std: tuple[float, ...] = DEFAULT_P0_STD,
                  q_boost: float = 1.0, nis_gate: float = 4.0,
                  nis_tau_s: float = 0.1) -> None:
         if meas_std_k <= 0:
@@ -98,18 +154,36 @@ class _Estimator:
         self.nis_avg = 1.0
         self.q_scale = 1.0
         self.params = params
+        self.model = as_state_model(params)
+        #: the three-node layout on floats (the path before the protocol, bit-identical)
+        self.three_node = isinstance(self.model, ThreeNodeModel)
+        n = self.model.n_states
+        self.dim = n + 1
         self.meas_std_k = float(meas_std_k)
-        self.q_psd = np.array([*q_temp_k, q_dist_w], dtype=float) ** 2
-        self.p0 = np.diag(np.asarray(p0_std, dtype=float) ** 2)
-        self._f = make_step4(params)
+        self.q_psd = np.array([*_per_state(tuple(q_temp_k), n, False), q_dist_w],
+                              dtype=float) ** 2
+        self.p0 = np.diag(np.asarray(_per_state(tuple(p0_std), n, True), dtype=float) ** 2)
+        if self.three_node:
+            assert isinstance(self.model, ThreeNodeModel)
+            step4 = make_step4(self.model.params)
+            self._f = step4
+
+            def fx3(x: np.ndarray, i: float, dt: float) -> np.ndarray:
+                tc, tm, th, qd = x.tolist()
+                return np.array(step4(tc, tm, th, qd, i, dt))
+
+            self._fx_model: Step = fx3
+        else:
+            self._fx_model = make_model_step(self.model)
         self._R = np.array([[self.meas_std_k**2]])
 
     def config(self) -> dict[str, Any]:
         """The estimator's settings (JSON-serialisable)."""
         q = np.sqrt(self.q_psd)
         return {"kind": self.kind, "meas_std_k": self.meas_std_k,
-                "q_temp_k_per_sqrt_s": [float(v) for v in q[:3]],
-                "q_dist_w_per_sqrt_s": float(q[3]),
+                "model": self.model.structure,
+                "q_temp_k_per_sqrt_s": [float(v) for v in q[:-1]],
+                "q_dist_w_per_sqrt_s": float(q[-1]),
                 "q_boost": self.q_boost, "nis_gate": self.nis_gate,
                 "nis_tau_s": self.nis_tau_s,
                 "p0_std": [float(v) for v in np.sqrt(np.diag(self.p0))]}
@@ -133,23 +207,31 @@ class _Estimator:
     def _restart_adaptation(self) -> None:
         self.nis_avg, self.q_scale = 1.0, 1.0
 
-    def _x0(self, tc: float, tm: float | None, th: float | None, q_dist: float) -> np.ndarray:
-        rm, rh = rest_hidden(self.params, tc)
+    def _x0(self, tc: float, tm: float | None, th: float | None, q_dist: float,
+            current: float = 0.0) -> np.ndarray:
+        """The start state: on the three-node model (Tc, Tm, Th, q_dist) with the hidden nodes
+        at rest unless given; on another model its :meth:`~StateModel.start_state` at ``tc``
+        held by ``current``."""
+        if not self.three_node:
+            return np.array([*self.model.start_state(tc, current), q_dist])
+        assert isinstance(self.model, ThreeNodeModel)
+        rm, rh = rest_hidden(self.model.params, tc)
         return np.array([tc, rm if tm is None else tm, rh if th is None else th, q_dist])
 
     # interface implemented by the subclasses
     @property
     def x(self) -> np.ndarray:
-        """Posterior state [Tc, Tm, Th, q_dist]."""
+        """Posterior state (dim,): [Tc, Tm, Th, q_dist] on the three-node model, the model's
+        n states then q_dist on another."""
         raise NotImplementedError
 
     @property
     def P(self) -> np.ndarray:
-        """Posterior covariance (4 x 4)."""
+        """Posterior covariance (dim x dim)."""
         raise NotImplementedError
 
     def reset(self, tc: float, tm: float | None = None, th: float | None = None,
-              q_dist: float = 0.0) -> None:
+              q_dist: float = 0.0, current: float = 0.0) -> None:
         raise NotImplementedError
 
     def step(self, tc_meas: float, current: float, dt: float) -> np.ndarray:
@@ -171,7 +253,7 @@ class _Estimator:
     @property
     def q_dist(self) -> float:
         """Estimated heat-load disturbance (W) on top of the model's ``q_laser``."""
-        return float(self.x[3])
+        return float(self.x[-1])
 
 
 class UkfEstimator(_Estimator):
@@ -183,21 +265,20 @@ class UkfEstimator(_Estimator):
 
     kind = "ukf"
 
-    def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
-                 q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
+    def __init__(self, params: PlantParams | StateModel, meas_std_k: float = DEFAULT_MEAS_STD_K,
+                 q_temp_k: tuple[float, ...] = DEFAULT_Q_TEMP_K,
                  q_dist_w: float = DEFAULT_Q_DIST_W,
-                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
+                 p0_std: tuple[float, ...] = DEFAULT_P0_STD,
                  alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0,
                  **adaptive: float) -> None:
         super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std, **adaptive)
-        pts = MerweScaledSigmaPoints(4, alpha=alpha, beta=beta, kappa=kappa)
-        self.ukf = _FastUKF(dim_x=4, dim_z=1, dt=0.01, hx=_hx, fx=self._fx, points=pts)
+        pts = MerweScaledSigmaPoints(self.dim, alpha=alpha, beta=beta, kappa=kappa)
+        self.ukf = _FastUKF(dim_x=self.dim, dim_z=1, dt=0.01, hx=_hx, fx=self._fx, points=pts)
         self.ukf.R = self._R
-        self.reset(float(params.t_amb))
+        self.reset(float(self.model.t_amb))
 
     def _fx(self, s: np.ndarray, dt: float, current: float = 0.0) -> np.ndarray:
-        tc, tm, th, qd = s.tolist()
-        return np.array(self._f(tc, tm, th, qd, current, dt))
+        return self._fx_model(s, current, dt)
 
     @property
     def x(self) -> np.ndarray:
@@ -208,9 +289,9 @@ class UkfEstimator(_Estimator):
         return self.ukf.P
 
     def reset(self, tc: float, tm: float | None = None, th: float | None = None,
-              q_dist: float = 0.0) -> None:
+              q_dist: float = 0.0, current: float = 0.0) -> None:
         """Start at ``tc`` with the hidden nodes at rest given it unless given."""
-        self.ukf.x = self._x0(tc, tm, th, q_dist)
+        self.ukf.x = self._x0(tc, tm, th, q_dist, current)
         self.ukf.P = self.p0.copy()
         self._restart_adaptation()
 
@@ -255,18 +336,18 @@ class EkfEstimator(_Estimator):
     RK4 step and ``F`` is its forward-difference Jacobian at the prior state."""
 
     kind = "ekf"
-    _H = np.array([[1.0, 0.0, 0.0, 0.0]])
 
-    def __init__(self, params: PlantParams, meas_std_k: float = DEFAULT_MEAS_STD_K,
-                 q_temp_k: tuple[float, float, float] = DEFAULT_Q_TEMP_K,
+    def __init__(self, params: PlantParams | StateModel, meas_std_k: float = DEFAULT_MEAS_STD_K,
+                 q_temp_k: tuple[float, ...] = DEFAULT_Q_TEMP_K,
                  q_dist_w: float = DEFAULT_Q_DIST_W,
-                 p0_std: tuple[float, float, float, float] = DEFAULT_P0_STD,
+                 p0_std: tuple[float, ...] = DEFAULT_P0_STD,
                  fd_step: float = 1e-3, **adaptive: float) -> None:
         super().__init__(params, meas_std_k, q_temp_k, q_dist_w, p0_std, **adaptive)
-        self.ekf = ExtendedKalmanFilter(dim_x=4, dim_z=1)
+        self.ekf = ExtendedKalmanFilter(dim_x=self.dim, dim_z=1)
         self.ekf.R = self._R
+        self._H = np.eye(1, self.dim)
         self.fd_step = fd_step
-        self.reset(float(params.t_amb))
+        self.reset(float(self.model.t_amb))
 
     @property
     def x(self) -> np.ndarray:
@@ -277,13 +358,15 @@ class EkfEstimator(_Estimator):
         return np.asarray(self.ekf.P)
 
     def reset(self, tc: float, tm: float | None = None, th: float | None = None,
-              q_dist: float = 0.0) -> None:
-        self.ekf.x = self._x0(tc, tm, th, q_dist)
+              q_dist: float = 0.0, current: float = 0.0) -> None:
+        self.ekf.x = self._x0(tc, tm, th, q_dist, current)
         self.ekf.P = self.p0.copy()
         self._restart_adaptation()
 
     def _linearise(self, x: list[float], current: float, dt: float
-                   ) -> tuple[tuple[float, ...], np.ndarray]:
+                   ) -> tuple[Any, np.ndarray]:
+        if not self.three_node:
+            return self._linearise_model(np.array(x), current, dt)
         f, e = self._f, self.fd_step
         x1 = f(x[0], x[1], x[2], x[3], current, dt)
         jac = np.empty((4, 4))
@@ -294,6 +377,17 @@ class EkfEstimator(_Estimator):
             jac[:, k] = [(fk[j] - x1[j]) / e for j in range(4)]
         return x1, jac
 
+    def _linearise_model(self, x: np.ndarray, current: float, dt: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        f, e = self._fx_model, self.fd_step
+        x1 = f(x, current, dt)
+        jac = np.empty((self.dim, self.dim))
+        for k in range(self.dim):
+            xp = x.copy()
+            xp[k] += e
+            jac[:, k] = (f(xp, current, dt) - x1) / e
+        return x1, jac
+
     def step(self, tc_meas: float, current: float, dt: float) -> np.ndarray:
         k = self.ekf
         x1, jac = self._linearise(k.x.tolist(), current, dt)
@@ -302,17 +396,15 @@ class EkfEstimator(_Estimator):
         k.x = np.array(x1)
         k.P = _sym_pd(jac @ k.P @ jac.T + k.Q)
         k.x_prior, k.P_prior = k.x.copy(), k.P.copy()
-        k.update(np.array([tc_meas]), _hjac, _hx)
+        h = self._H
+        k.update(np.array([tc_meas]), lambda _x: h, _hx)
         k.P = _sym_pd(k.P)
         self._adapt(float(k.y[0]), float(k.S[0, 0]), dt)
         return np.asarray(k.x).copy()
 
 
-def _hjac(_x: np.ndarray) -> np.ndarray:
-    return EkfEstimator._H
-
-
-def make_estimator(kind: str, params: PlantParams, **kw: Any) -> UkfEstimator | EkfEstimator:
+def make_estimator(kind: str, params: PlantParams | StateModel, **kw: Any
+                   ) -> UkfEstimator | EkfEstimator:
     """``kind`` "ukf" or "ekf"."""
     if kind == "ukf":
         return UkfEstimator(params, **kw)
@@ -325,7 +417,7 @@ def make_estimator(kind: str, params: PlantParams, **kw: Any) -> UkfEstimator | 
 class EstimationRun:
     """Estimates over one trajectory; RMSEs (mK) against truth where it was given."""
 
-    x: np.ndarray  # (n, 4) posterior states; row 0 the initial state
+    x: np.ndarray  # (n, dim) posterior states; row 0 the initial state
     rmse_mk: dict[str, float]
     min_eig_p: float  # smallest eigenvalue of P seen (stays > 0)
     max_asym_p: float  # largest |P - P^T| seen
@@ -340,7 +432,7 @@ def run_estimator(est: UkfEstimator | EkfEstimator, tc_meas: np.ndarray, current
     n = len(tc_meas)
     if reset:
         est.reset(float(tc_meas[0]))
-    xs = np.empty((n, 4))
+    xs = np.empty((n, est.dim))
     xs[0] = est.x
     min_eig, max_asym = math.inf, 0.0
     for k in range(1, n):
@@ -358,7 +450,7 @@ def run_estimator(est: UkfEstimator | EkfEstimator, tc_meas: np.ndarray, current
                 err = xs[k0:, col] - np.asarray(truth[name])[k0:]
                 rmse[name] = float(1e3 * np.sqrt(np.mean(err**2)))
         if "q" in truth:
-            err = xs[k0:, 3] + est.params.q_laser - np.asarray(truth["q"])[k0:]
+            err = xs[k0:, -1] + est.model.q_laser - np.asarray(truth["q"])[k0:]
             rmse["q_mw"] = float(1e3 * np.sqrt(np.mean(err**2)))
     return EstimationRun(x=xs, rmse_mk=rmse, min_eig_p=min_eig, max_asym_p=max_asym)
 

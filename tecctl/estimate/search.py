@@ -355,9 +355,14 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
            holdout_fraction: float = 0.2, extra_start: PlantParams | None = None,
            noise_k: float = 0.002, prior_sigma: float = 1.0, max_nfev: int = 40,
            substeps: int | None = None, screen_nfev: int = 4, n_refine: int = 2,
-           progress: Progress | None = None) -> GreyBoxResult:
+           progress: Progress | None = None, quick: bool = False) -> GreyBoxResult:
     """The structure and multi-start search (module docstring). ``substeps`` is accepted for
-    the old signature and ignored: each candidate chooses its own from its time constants."""
+    the old signature and ignored: each candidate chooses its own from its time constants.
+
+    ``quick``: the narrow candidates only (then the fallback where they do not validate), no
+    structure screening: for the test suite's many fits on the library's own presets
+    (``TECCTL_GREYBOX_SEARCH=quick``, :func:`tecctl.fitting.identify_greybox`), never the
+    default; the verdict is the same rule."""
     t_start = time.perf_counter()
 
     def report(stage: str, frac: float) -> None:
@@ -388,8 +393,8 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
     if extra_start is not None:
         starts["given"] = extra_start
     # a sensor lag is a refinement of a structure: screened from the datasheet start only
-    jobs = [(st, name, p) for st in STRUCTURES for name, p in starts.items()
-            if not st.lag or name == "butterfly"]
+    jobs = [] if quick else [(st, name, p) for st in STRUCTURES for name, p in starts.items()
+                             if not st.lag or name == "butterfly"]
     screened: list[Candidate] = []
     for k, (st, name, p) in enumerate(jobs):
         report("screen", k / len(jobs))
