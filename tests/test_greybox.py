@@ -68,15 +68,19 @@ def test_recovers_parameters(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
 
 def test_solution_is_a_minimum_of_the_robust_cost(paper_fit: tuple[SweepLog, GreyBoxResult]
                                                    ) -> None:
-    """The reported parameters are a (local) minimum of the fit's own objective, inside the
-    bounds: stepping any fitted coordinate by ±2 % (log) or ±20 mK (ambient) raises the soft_l1
-    cost. A solver stopped early, a wrong Jacobian or a parameter pinned at a bound fails this."""
+    """The reported parameters are a (local) minimum of the winning candidate's own objective,
+    inside its bounds: stepping any fitted coordinate by ±2 % (log) or ±20 mK (ambient) raises the
+    soft_l1 cost. The problem is rebuilt from what the result records (the winner's start, its
+    prior width, the coordinates ``x`` relative to that start), not from a preset. A solver
+    stopped early, a wrong Jacobian or a parameter pinned at a bound fails this."""
+    from tecctl.plant.params import PlantParams
+
     log, res = paper_fit
     assert res.fit["at_bounds"] == []
     names = tuple(res.fit["x"])
-    problem = GreyBoxProblem(get_preset("paper"), make_batch(log.runs(), [
-        Segment(r, n) for r, n in res.fit["segments"]]), log.period, res.fit["substeps"], 2e-4,
-        0.5, names)
+    problem = GreyBoxProblem(PlantParams.from_dict(res.fit["start_params"]), make_batch(
+        log.runs(), [Segment(r, n) for r, n in res.fit["segments"]]), log.period,
+        res.fit["substeps"], 2e-4, res.fit["prior_sigma"], names, lag0=res.fit["lag0_s"])
     x = np.array([res.fit["x"][n] for n in names])
 
     def cost(x: np.ndarray) -> float:
@@ -88,7 +92,9 @@ def test_solution_is_a_minimum_of_the_robust_cost(paper_fit: tuple[SweepLog, Gre
         step = np.zeros(len(x))
         step[k] = 0.02  # log units (2 %), or K for the ambient offset
         assert cost(x + step) > c0 and cost(x - step) > c0, name
+    # the search found the paper package's junction without being told the preset
     assert res.params.junction == get_preset("paper").junction
+    assert res.validated and res.fit["best_physical"] == res.fit["serving"]
 
 
 def test_identifiability_flags_scale_symmetry(paper_fit: tuple[SweepLog, GreyBoxResult]) -> None:
@@ -124,7 +130,8 @@ def test_budget_uses_contiguous_run_prefixes() -> None:
 
 def test_budget_fit_reports_fraction_and_roundtrips() -> None:
     log = synthetic_log(n_runs=12, duration_s=50.0)
-    res = identify(log, budget=0.1, noise_k=2e-4, seed=0)
+    # the bookkeeping is the search's, quick or not: the quick form keeps this test fast
+    res = identify(log, budget=0.1, noise_k=2e-4, seed=0, quick=True)
     assert res.fraction_used == pytest.approx(0.1, abs=0.005)
     assert res.fit["n_samples_used"] == round(0.1 * log.n_samples)
     assert res.validation_rmse_mk < 5.0
@@ -198,3 +205,41 @@ def test_validation_verdict_is_ok_only_within_three_times_the_noise() -> None:
     assert not validation_verdict(6.1, 0.002)["ok"]
     assert not validation_verdict(float("nan"), 0.002)["ok"]
     assert "> 3 x noise" in validation_verdict(50.0, 0.002)["reason"]
+
+
+def test_quick_search_verdict_on_a_foreign_family(tmp_path: Path) -> None:
+    """A short sweep of a family tecctl's model does not contain (a thermistor behind a sensor
+    lag): whatever the quick search serves, ``ok`` is exactly "held-out free run within 3x the
+    measured noise", a not-ok says why in one line, and the model-based controllers follow the
+    verdict (mpc refuses a model that did not validate; ``auto`` then runs a PID)."""
+    import subprocess
+    import sys
+
+    from tecctl.control.build import build_controller, choose_auto
+    from tecctl.control.registry import ControllerResources
+    from tecctl.control.resources import attach_greybox
+    from tecctl.errors import ConfigError
+    from tecctl.log import load_log
+
+    out = tmp_path / "sweep"
+    subprocess.run([sys.executable, "-m", "tecctl", "excite", "--driver", "sim", "--preset",
+                    "lagged-sensor", "--profile", "calibration-small", "--duration", "120",
+                    "--module", "SN0101", "--out", str(out), "--db", "none"],
+                   check=True, capture_output=True)
+    res = identify(load_log(out), budget=0.05, seed=0, quick=True)
+    v = res.validation
+    assert v["ok"] == (v["free_run_rmse_mk"] <= 3.0 * v["noise_mk"])
+    assert res.fit["search"] and res.structure == res.state_model().structure
+    back = GreyBoxResult.from_dict(json.loads(json.dumps(res.to_dict())))
+    resources = ControllerResources()
+    attach_greybox(resources, back)
+    assert resources.greybox_model is not None
+    assert resources.greybox_model.to_dict() == res.model
+    if v["ok"]:
+        assert choose_auto(resources) == ("mpc", None)
+        build_controller("mpc", resources)
+    else:
+        assert "\n" not in v["reason"] and "> 3 x noise" in v["reason"]
+        with pytest.raises(ConfigError, match="failed validation"):
+            build_controller("mpc", resources)
+        assert choose_auto(resources)[0] == "pid"

@@ -162,3 +162,32 @@ def test_evaluate_on_log_reports_hidden_rmse() -> None:
     rep = evaluate_on_log(log, p, "ekf")
     assert len(rep["runs"]) == 2
     assert rep["rmse_mk"]["tm"] < 30.0 and rep["rmse_mk"]["th"] < 60.0
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_filters_run_on_a_lagged_and_an_lti_model(kind: str) -> None:
+    """The filters take any serving model of the protocol: n states + the disturbance. On a
+    sensor-lagged module filtered with its own model, the estimate follows the noisy reading
+    to well within the noise, and the disturbance state stays near zero."""
+    from tecctl.estimate.kalman import make_estimator, run_estimator
+    from tecctl.plant.params import module_params
+    from tecctl.plant.statemodel import LaggedSensorModel, lti_from_plant, simulate_lagged
+
+    p = module_params("butterfly", "SN0003")
+    lagged = LaggedSensorModel(p, 0.3)
+    rng = np.random.default_rng(5)
+    dt = 0.01
+    cur = np.repeat(rng.uniform(-0.4, 0.4, size=20), 50)
+    y = simulate_lagged(p, 0.3, np.array([25.0]), cur[:, None], dt)[:, 0]
+    meas = np.concatenate([[25.0], y[:-1]]) + 0.002 * rng.standard_normal(len(cur))
+    est = make_estimator(kind, lagged)
+    assert est.x.shape == (5,) and est.P.shape == (5, 5)
+    run = run_estimator(est, meas, cur, dt)
+    err = run.x[100:, 0] - np.concatenate([[25.0], y[:-1]])[100:]
+    assert np.sqrt(np.mean(err**2)) < 0.002
+    assert abs(run.x[-1, -1]) < 0.05
+    lti = lti_from_plant(lagged, t0=25.0)
+    assert lti is not None
+    est = make_estimator(kind, lti)
+    assert est.x.shape == (lti.n_states + 1,)
+    assert np.all(np.isfinite(run_estimator(est, meas, cur, dt).x))

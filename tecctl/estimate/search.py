@@ -501,6 +501,9 @@ def _result(log: SweepLog, data: Data, best: Candidate, serving: Candidate,
         "nfev": best.nfev, "message": best.message,
         "total_time_s": time.perf_counter() - t_start, "at_bounds": list(best.at_bounds),
         "x": {n: float(v) for n, v in zip(names, best.x, strict=True)},
+        # what ``x`` is relative to: the best physical candidate's problem can be rebuilt
+        "start_params": problem.prior.to_dict(), "prior_sigma": problem.prior_sigma,
+        "lag0_s": problem.lag0,
         "fixed": [*FIXED_BY_FAMILY[2:], "alpha_ref"],
     }
     return GreyBoxResult(params=est, validation_rmse_mk=serving.validation_rmse_mk,
