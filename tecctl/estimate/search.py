@@ -346,9 +346,10 @@ def fit_lti(data: Data, start: LtiModel, start_name: str, nfev: int) -> Candidat
                      stage="fallback", message=str(sol.message))
 
 
-def _key(c: Candidate) -> float:
-    v = c.validation_rmse_mk
-    return v if math.isfinite(v) else float("inf")
+def _key(c: Candidate) -> tuple[float, float]:
+    """Rank by held-out free-run error; ties (no held-out run: every one NaN) by training error."""
+    v, t = c.validation_rmse_mk, c.train_rmse_mk
+    return (v if math.isfinite(v) else float("inf"), t if math.isfinite(t) else float("inf"))
 
 
 def search(log: SweepLog, budget: float | None = None, seed: int = 0,
@@ -481,7 +482,7 @@ def _result(log: SweepLog, data: Data, best: Candidate, serving: Candidate,
     total = log.n_samples
     used = sum(s.length for s in data.segments)
     rows = [c.row() for c in physical] + [c.row() for c in fallback]
-    if not verdict["ok"]:
+    if not verdict["ok"] and math.isfinite(serving.validation_rmse_mk):
         verdict = {**verdict, "reason": f"{verdict['reason']}: no structure searched "
                    f"({len(rows)} candidates, best {serving.label}) validates"}
     fit = {
