@@ -45,12 +45,17 @@ def build_controller(name: str, resources: ControllerResources) -> Controller:
         raise ConfigError(f"controller {name!r} refuses the identified model: it failed "
                           f"validation ({why}); refit with a longer or different sweep "
                           f"(`tecctl excite` + `tecctl fit`), or run `-c pid` / `-c autotuned-pid`")
+    unverified = _unverified_structure(resources)
+    if name == "mpc" and unverified is not None:
+        raise ConfigError(f"controller 'mpc' does not run on the identified {unverified} model yet "
+                          f"(its closed loop is not verified: it diverged on a sensor-lag module); "
+                          f"run `-c autotuned-pid`, or the default `-c auto`, which falls back")
     if s.estimators:
         own = kind or s.estimators[0]
         if own not in s.estimators:
             raise ConfigError(f"controller {name!r} filters with its own "
                               f"{'/'.join(s.estimators)}; it does not take --estimator {kind}")
-        params = resources.greybox if s.estimator_model == GREYBOX else resources.oracle
+        params = resources.serving_model if s.estimator_model == GREYBOX else resources.oracle
         assert params is not None  # checked above
         state = StateEstimate(own, params, **resources.noise.merged_over(s.noise).kwargs())
         ctrl = s.build(resources, state)
@@ -60,9 +65,21 @@ def build_controller(name: str, resources: ControllerResources) -> Controller:
     ctrl = s.build(resources, None)
     if kind is None:
         return ctrl
-    assert resources.greybox is not None  # checked above
-    return FilteredController(ctrl, StateEstimate(kind, resources.greybox,
+    serving = resources.serving_model
+    assert serving is not None  # checked above
+    return FilteredController(ctrl, StateEstimate(kind, serving,
                                                   **resources.noise.kwargs()))
+
+
+def _unverified_structure(resources: ControllerResources) -> str | None:
+    """The structure of a serving model other than the three-node network (a sensor-lagged
+    network, the LTI fallback), on which the MPC's closed loop has not been verified yet."""
+    from tecctl.plant.statemodel import ThreeNodeModel
+
+    model = resources.greybox_model
+    if model is None or isinstance(model, ThreeNodeModel):
+        return None
+    return str(model.structure)
 
 
 def choose_auto(resources: ControllerResources) -> tuple[str, str | None]:
@@ -73,6 +90,8 @@ def choose_auto(resources: ControllerResources) -> tuple[str, str | None]:
         why = "no identified model (--model DIR from `tecctl fit`)"
     elif not resources.greybox_validated:
         why = f"the identified model failed validation ({resources.greybox_refusal()})"
+    elif (unverified := _unverified_structure(resources)) is not None:
+        why = f"the identified model is {unverified}, on which mpc is not yet verified"
     else:
         return "mpc", None
     if resources.tuning is not None:

@@ -21,7 +21,7 @@ Every cycle (10 ms):
    input slope b_j from one vectorised evaluation of f (at fixed temperatures f is *exactly*
    quadratic in u, Peltier ∝ u, Joule ∝ u², so b_j = g1 + 2·g2·ū_k from three currents). Each
    segment is integrated exactly (J_j has real negative eigenvalues, an RC network: one batched
-   3×3 eigendecomposition for all segments). When the new plan's currents or trajectory moved
+   nx×nx eigendecomposition for all segments). When the new plan's currents or trajectory moved
    away from what they were linearised about (a setpoint step), the cycle linearises again along
    the new plan (at most twice more); in steady state the shifted trajectory is still accurate
    and a cycle linearises once. Why: the MPC before linearised once per cycle, at x̂ with the
@@ -92,7 +92,7 @@ from tecctl.control.registry import (
     register,
 )
 from tecctl.plant.params import PlantParams
-from tecctl.plant.threenode import make_rhs
+from tecctl.plant.statemodel import StateModel, as_state_model
 
 MPC_Q_DIST_W = 3e-4  # W/sqrt(s), steady state (the estimators' default is 3e-3)
 MPC_Q_BOOST = 100.0  # cap of the adaptive amplitude scale
@@ -253,7 +253,8 @@ class MpcController(Controller):
     :param points_per_block: constraint points per block (at most one per period).
     """
 
-    def __init__(self, params: PlantParams, estimator: StateEstimator, name: str = "mpc",
+    def __init__(self, params: PlantParams | StateModel, estimator: StateEstimator,
+                 name: str = "mpc",
                  dt: float = 0.01, limit_a: float = 1.5, blocks: tuple[int, ...] = DEFAULT_BLOCKS,
                  rho: float = 2e-5, terminal: float = 3.0, plan_offset: bool = True,
                  overshoot_mk: float | None = None,
@@ -270,8 +271,11 @@ class MpcController(Controller):
         self.terminal = terminal
         self.plan_offset = plan_offset
         self.state = estimator
-        self._rhs = make_rhs(params)
-        self.q0, self.ta = float(params.q_laser), float(params.t_amb)
+        # any n-state model of the protocol (state 0 measured); a PlantParams is the three-node one
+        model = as_state_model(params)
+        self._rhs = model.rhs
+        self.nx = model.n_states
+        self.q0, self.ta = float(model.q_laser), float(model.t_amb)
         # difference operator of the moves: (D u)_k = u_k - u_{k-1}, u_{-1} the last command
         d = np.eye(self.n) - np.eye(self.n, k=-1)
         self._dtd = rho * (d.T @ d)
@@ -290,7 +294,7 @@ class MpcController(Controller):
         self._t_bound = np.concatenate([[0.0], np.cumsum(self._seg_h)])  # (n_seg + 1,)
         self._t_mid = 0.5 * (self._t_bound[:-1] + self._t_bound[1:])
         self.dt = dt
-        #: the last plan's predicted (T_c, T_m, T_h) at the segment boundaries, (n_seg + 1, 3):
+        #: the last plan's predicted (T_c, T_m, T_h) at the segment boundaries, (n_seg + 1, nx):
         #: the next cycle linearises along it, shifted by a period (real-time iteration)
         self._traj: np.ndarray | None = None
         self.linearisations = 0
@@ -313,28 +317,27 @@ class MpcController(Controller):
 
     def _model(self, x_lin: np.ndarray, u_lin: np.ndarray, qd: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The right-hand side linearised at m points (T_c, T_m, T_h) ``x_lin`` (m, 3) with
-        currents ``u_lin`` (m,) and the heat load q_laser + ``qd``: (J, f, b), the state
-        Jacobians (m, 3, 3), f(x̄, ū) (m, 3) and ∂f/∂u at (x̄, ū) (m, 3). One vectorised
-        evaluation: at fixed temperatures f is exactly quadratic in u (Peltier ∝ u, Joule ∝ u²),
-        so f(x̄, ·) = f0 + g1·u + g2·u² follows from the currents −limit, 0, +limit."""
+        """The right-hand side linearised at m points ``x_lin`` (m, nx) (the model's states, the
+        measured one first) with currents ``u_lin`` (m,) and the heat load q_laser + ``qd``:
+        (J, f, b), the state Jacobians (m, nx, nx), f(x̄, ū) (m, nx) and ∂f/∂u at (x̄, ū)
+        (m, nx). One vectorised evaluation: at fixed temperatures f is exactly quadratic in u
+        (Peltier ∝ u, Joule ∝ u²), so f(x̄, ·) = f0 + g1·u + g2·u² follows from the currents
+        −limit, 0, +limit."""
         e = 1e-4
         lim = self.limit
+        nx = self.nx
         m = len(u_lin)
-        # columns: base, +e on each node (at ū), then −limit, 0, +limit (at x̄)
-        tcs = np.repeat(x_lin[:, :1], 7, axis=1)
-        tms = np.repeat(x_lin[:, 1:2], 7, axis=1)
-        ths = np.repeat(x_lin[:, 2:3], 7, axis=1)
-        tcs[:, 1] += e
-        tms[:, 2] += e
-        ths[:, 3] += e
-        us = np.empty((m, 7))
-        us[:, :4] = u_lin[:, None]
-        us[:, 4:] = (-lim, 0.0, lim)
-        r = np.stack(self._rhs(tcs, tms, ths, us, self.q0 + qd, self.ta), axis=1)  # (m, 3, 7)
-        jac = (r[:, :, 1:4] - r[:, :, :1]) / e
-        g1 = (r[:, :, 6] - r[:, :, 4]) / (2.0 * lim)
-        g2 = (r[:, :, 6] + r[:, :, 4] - 2.0 * r[:, :, 5]) / (2.0 * lim * lim)
+        # columns: base, +e on each state (at ū), then −limit, 0, +limit (at x̄)
+        xs = np.repeat(np.asarray(x_lin, dtype=float).T[:, :, None], nx + 4, axis=2)
+        for i in range(nx):
+            xs[i, :, 1 + i] += e
+        us = np.empty((m, nx + 4))
+        us[:, :nx + 1] = u_lin[:, None]
+        us[:, nx + 1:] = (-lim, 0.0, lim)
+        r = np.asarray(self._rhs(xs, us, self.q0 + qd, self.ta)).transpose(1, 0, 2)
+        jac = (r[:, :, 1:nx + 1] - r[:, :, :1]) / e  # (m, nx, nx)
+        g1 = (r[:, :, nx + 3] - r[:, :, nx + 1]) / (2.0 * lim)
+        g2 = (r[:, :, nx + 3] + r[:, :, nx + 1] - 2.0 * r[:, :, nx + 2]) / (2.0 * lim * lim)
         return jac, r[:, :, 0], g1 + 2.0 * g2 * u_lin[:, None]
 
     def _predict(self, x0: np.ndarray, x_lin: np.ndarray, qd: float
@@ -344,7 +347,7 @@ class MpcController(Controller):
         ẋ = f(x̄_j, ū_j) + J_j·(x − x̄_j) + b_j·(u − ū_j), integrated exactly over the segment.
 
         Returns (Z, S, jac_last, ss0, s1): the state at the segment boundaries x = Z + S·u,
-        Z (n_seg + 1, 3) and S (n_seg + 1, 3, n); and the last segment's model steady state
+        Z (n_seg + 1, nx) and S (n_seg + 1, nx, n); and the last segment's model steady state
         T_c,ss = ss0 + s1·u_N (the terminal term)."""
         u_lin = self.u_plan[self._seg_block]
         jac, f_lin, b = self._model(x_lin, u_lin, qd)
@@ -355,16 +358,16 @@ class MpcController(Controller):
         ex = np.exp(hl)
         small = np.abs(hl) < 1e-8
         phi = np.where(small, self._seg_h[:, None], (ex - 1.0) / np.where(small, 1.0, lam))
-        a_seg = np.einsum("sij,sj,sjl->sil", vec, ex, vinv).real  # e^{J h}, (n_seg, 3, 3)
+        a_seg = np.einsum("sij,sj,sjl->sil", vec, ex, vinv).real  # e^{J h}, (n_seg, nx, nx)
         p_seg = np.einsum("sij,sj,sjl->sil", vec, phi, vinv).real  # ∫₀ʰ e^{Js} ds
         # x⁺ = a·x + w + pb·u_k with w = x̄ − a·x̄ + P·drift (the affine part)
         w = x_lin - np.einsum("sij,sj->si", a_seg, x_lin) + np.einsum("sij,sj->si", p_seg, drift)
         pb = np.einsum("sij,sj->si", p_seg, b)
         n_seg = len(self._seg_h)
-        z_all = np.empty((n_seg + 1, 3))
-        s_all = np.empty((n_seg + 1, 3, self.n))
+        z_all = np.empty((n_seg + 1, self.nx))
+        s_all = np.empty((n_seg + 1, self.nx, self.n))
         z = np.asarray(x0, dtype=float)
-        s = np.zeros((3, self.n))
+        s = np.zeros((self.nx, self.n))
         z_all[0], s_all[0] = z, s
         for j in range(n_seg):
             a = a_seg[j]
@@ -379,9 +382,10 @@ class MpcController(Controller):
 
     def _lin_points(self, traj: np.ndarray, shift: float) -> np.ndarray:
         """Linearisation points: ``traj`` (n_seg + 1, 3, at the segment boundaries) at the
-        segment midpoints ``shift`` seconds later, (n_seg, 3)."""
+        segment midpoints ``shift`` seconds later, (n_seg, nx)."""
         t = self._t_mid + shift
-        return np.stack([np.interp(t, self._t_bound, traj[:, i]) for i in range(3)], axis=1)
+        return np.stack([np.interp(t, self._t_bound, traj[:, i]) for i in range(self.nx)],
+                        axis=1)
 
     def plan(self, setpoint: float) -> np.ndarray:
         """Solve the QP from the present estimate; returns the planned block currents (applied
@@ -391,12 +395,13 @@ class MpcController(Controller):
         away from that linearisation, again along the new one (at most :data:`RELINEARISE`
         more times)."""
         x = self.state.x
-        x0, qd = np.asarray(x[:3], dtype=float), float(x[3])
+        x0, qd = np.asarray(x[:self.nx], dtype=float), float(x[self.nx])
         if self._traj is None:
             x_lin = np.repeat(x0[None, :], len(self._seg_h), axis=0)
         else:
             # the last plan's trajectory a period on, moved by what the estimate has seen since
-            now = np.array([np.interp(self.dt, self._t_bound, self._traj[:, i]) for i in range(3)])
+            now = np.array([np.interp(self.dt, self._t_bound, self._traj[:, i])
+                            for i in range(self.nx)])
             x_lin = self._lin_points(self._traj, self.dt) + (x0 - now)
         self.qp_iters = 0
         self.linearisations = 0
@@ -483,7 +488,7 @@ class MpcController(Controller):
         return self.u_cmd
 
 
-def mpc_estimator(params: PlantParams, kind: str = "ekf",
+def mpc_estimator(params: PlantParams | StateModel, kind: str = "ekf",
                   noise: NoiseOptions = NoiseOptions()) -> StateEstimate:
     """The MPC's default estimator: ``kind`` over ``params`` with :data:`MPC_NOISE` under
     ``noise``."""
