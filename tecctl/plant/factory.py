@@ -51,6 +51,13 @@ class ThreeNodeModule(ThreeNodePlant):
     def describe(self) -> dict[str, Any]:
         return self.params.to_dict()
 
+    def snapshot(self) -> tuple[PlantState, float, float, float]:
+        # PlantState is replaced, never mutated, by step(), so holding it is a copy
+        return (self.state, self.time, self.q_laser, self.t_amb)
+
+    def restore(self, snapshot: tuple[PlantState, float, float, float]) -> None:
+        self.state, self.time, self.q_laser, self.t_amb = snapshot
+
 
 def make_plant(preset: str | PlantParams, module: str | None = None, spread: float = 0.10,
                dt: float = 0.01) -> ModulePlant:

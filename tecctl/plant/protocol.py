@@ -60,3 +60,14 @@ class ModulePlant(Protocol):
     def describe(self) -> dict[str, Any]:
         """The plant's parameters as JSON-able values (recorded in a log's meta)."""
         ...
+
+    def snapshot(self) -> Any:
+        """An opaque copy of everything :meth:`step` evolves and reads (the state, a sensor's lag
+        and delay line, the time, ``q_laser`` and ``t_amb``), so a search over input sequences
+        (:mod:`tecctl.control.bounds_sim`) can branch from one point without re-simulating the
+        common prefix. Later steps never change a snapshot."""
+        ...
+
+    def restore(self, snapshot: Any) -> None:
+        """Return to the point :meth:`snapshot` took (the snapshot stays usable)."""
+        ...

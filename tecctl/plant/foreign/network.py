@@ -385,6 +385,17 @@ class ForeignPlant:
     def terminal_voltage(self, current: float) -> float:
         return terminal_voltage(self.network, self.x, current)
 
+    def snapshot(self) -> tuple[tuple[float, ...], tuple[float, ...], float, float, float]:
+        """(state, delay line, time, q_laser, t_amb), all immutable."""
+        return (tuple(self.x), tuple(self._delay), self.time, self.q_laser, self.t_amb)
+
+    def restore(self, snapshot: tuple[tuple[float, ...], tuple[float, ...], float, float, float]
+                ) -> None:
+        x, delay, self.time, self.q_laser, self.t_amb = snapshot
+        self.x = list(x)
+        self._delay.clear()
+        self._delay.extend(delay)
+
     def describe(self) -> dict[str, Any]:
         return {**self.network.to_dict(), "integration_substeps": self.substeps,
                 "time_constants_s": [round(float(t), 4) for t in time_constants(self.network)]}
