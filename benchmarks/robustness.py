@@ -300,44 +300,65 @@ def reference(family: str, module: str, step_scenario: Any) -> dict[str, Any]:
 
 
 def controller_resources(names: list[str], model: Path | None, tuning: Any) -> Any:
-    """What the registry says ``names`` need, from the model directory and the tuning; a
-    controller whose need is missing is refused when it is built (a failure row)."""
-    from tecctl.control.registry import GREYBOX, ControllerResources, requirements
-    from tecctl.control.resources import load_model_resources
+    """What ``tecctl control --model MODEL --gains GAINS`` hands its controllers: the identified
+    model with its validation verdict (a model-based controller refuses one that failed it),
+    the tuning, and the CLI's default MPC overshoot option. A controller whose need is missing
+    is refused when it is built (a failure row)."""
+    from tecctl.commands.control import control
+    from tecctl.control.registry import ControllerResources
+    from tecctl.errors import ConfigError
 
-    needs = requirements(names)
-    try:
-        res = load_model_resources({n for n in needs if n == GREYBOX or n.startswith("surrogate:")},
-                                   model)
-    except Exception:  # no model (the fit failed) or an unreadable one: built without it
-        res = ControllerResources()
-    res.tuning = tuning
+    res = ControllerResources(tuning=tuning, overshoot_mk=cli_default(control, "overshoot_mk"))
+    if model is not None:
+        from tecctl.surrogate.artifact import load_greybox
+
+        try:
+            found = load_greybox(model)
+            res.greybox, res.greybox_validation = found.params, dict(found.validation)
+        except ConfigError:
+            pass  # no identified model in it: the controllers that need one are refused
     return res
 
 
 def closed_loop(name: str, resources: Any, scen: Any, driver: Callable[[int], Any]
                 ) -> dict[str, Any]:
-    """One closed-loop run at `tecctl control`'s defaults (seed 0): its metrics, how long the
-    band was held before the record's end, or the failure."""
+    """One closed-loop run as ``tecctl control`` makes it by default (seed 0, the online
+    supervisor on unless the command's default says otherwise; ``auto`` says what it ran): its
+    metrics, how long the band was held before the record's end, or the failure."""
     import numpy as np
 
-    from tecctl.control.build import build_controller
+    from tecctl.commands.control import control
+    from tecctl.control.build import build_controller, choose_auto
     from tecctl.control.loop import run_closed_loop
     from tecctl.control.metrics import BAND_K
+    from tecctl.control.registry import AUTO
 
     t0 = time.perf_counter()
+    chosen: dict[str, Any] = {}
     try:
+        if name == AUTO:
+            used, why = choose_auto(resources)
+            chosen = {"controller_used": used, "fallback_reason": why}
         ctrl = build_controller(name, resources)
+        if not cli_default(control, "no_supervisor"):
+            from tecctl.control.base import Gains
+            from tecctl.control.supervisor import Supervisor
+
+            tuned = resources.tuning
+            safe = None if tuned is None else Gains(tuned.kp, tuned.ki, tuned.kd, tuned.limit_a)
+            ctrl = Supervisor(ctrl, safe, safe_name="pid" if tuned is None else "autotuned-pid",
+                              disturbance_windows=tuple((d.start, d.start + d.duration)
+                                                        for d in scen.disturbances))
         with driver(0) as drv:
             res = run_closed_loop(drv, ctrl, scen)
     except Exception as exc:
-        return _failure(exc)
+        return {**chosen, **_failure(exc)}
     tc = res.tc_true if res.tc_true is not None else res.tc_meas
     out = np.flatnonzero(np.abs(tc - res.setpoint) > BAND_K)
     held = scen.duration if out.size == 0 else float(scen.duration - res.t[out[-1]] - 0.01)
-    events = {k: v for k, v in res.metrics.items() if "supervisor" in k or "event" in k}
-    return {**res.metrics, **res.timing(), "held_s": held, "wall_s": time.perf_counter() - t0,
-            "events": events or None}
+    return {**chosen, **res.metrics, **res.timing(), "held_s": held,
+            "wall_s": time.perf_counter() - t0,
+            "supervisor_events": list(getattr(res, "supervisor_events", []))}
 
 
 # -- the run --------------------------------------------------------------------------------------
@@ -452,8 +473,10 @@ def summarise(out: Path, families: list[str]) -> dict[str, Any]:
                                if "failure" not in r),
                 "failures": [f"{m} {s}: {r['failure']} ({r['error']})"
                              for (m, s), r in present.items() if "failure" in r],
-                "events": [f"{m} {s}: {r['events']}" for (m, s), r in present.items()
-                           if r.get("events")],
+                "events": [f"{m} {s}: {r['supervisor_events']}" for (m, s), r in present.items()
+                           if r.get("supervisor_events")],
+                "used": sorted(r["controller_used"] for r in present.values()
+                               if r.get("controller_used")),
                 "ratio_to_reference": ratios,
             }
         ident = {m: data.get((fam, m, "ident"), {}) for m in mods}
@@ -550,7 +573,8 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
          f"`tecctl control`'s default controller **`{default}`** (read from the command's "
          f"option default), with the paper's fixed `pid` and `autotuned-pid` as references, on "
          f"{', '.join(f'`{x}`' for x in SCENARIOS)}, scored on the true temperature of the "
-         "sensed node (noise seed 0)." + (" **Fast mode: short scenarios and sweeps; not the "
+         "sensed node (noise seed 0), each wrapped in the online supervisor as the command "
+         "does by default." + (" **Fast mode: short scenarios and sweeps; not the "
                                           "benchmark's figures.**" if meta.get("fast") else ""),
          "\nA run counts as settled when the scenario's settling (step; every change of "
          "tracking; recovery after every disturbance pulse) is within ±10 mK and the band is "
@@ -578,7 +602,11 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
             note = (f"{r['not_within_record']} run(s) not settled within record"
                     if r["not_within_record"] else "")
             if r["events"]:
-                note += f"; supervisor events: {len(r['events'])}"
+                note += f"; {len(r['events'])} run(s) with supervisor switches"
+            if r["used"]:
+                used = {u: r["used"].count(u) for u in sorted(set(r["used"]))}
+                note += "; ran " + ", ".join(f"{u} ×{n}" for u, n in used.items())
+            note = note.lstrip("; ")
             L.append(f"| {fam} | `{c}` | {sbs} | {f(_median(st))} / {f(_max(st))} | "
                      f"{f(_median(r['ratio_to_reference']))} / {f(_max(r['ratio_to_reference']))} "
                      f"| {f(r['overshoot_median'], 1)} / {f(r['overshoot_max'], 1)} | "
