@@ -179,9 +179,10 @@ def run_module(family: str, module: str, out: Path, fast: bool) -> dict[str, flo
     if tune_path.is_file():
         tune = json.loads(tune_path.read_text())
     else:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         tune = tune_module(family, module, driver)
         cost["tune_s"] = time.perf_counter() - t0
+        cost["tune_cpu_s"] = time.process_time() - c0
         _write(tune_path, tune)
     if "gains" in tune:
         from tecctl.control.tuning import TuneResult
@@ -190,12 +191,13 @@ def run_module(family: str, module: str, out: Path, fast: bool) -> dict[str, flo
 
     bound_path = runs / f"{key(family, module, 'bound')}.json"
     if not bound_path.is_file():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         _write(bound_path, reference(family, module, scens["step"]))
         cost["bound_s"] = time.perf_counter() - t0
+        cost["bound_cpu_s"] = time.process_time() - c0
 
     resources = None
-    t_loops = 0.0
+    t_loops = c_loops = 0.0
     for sc_name, scen in scens.items():
         for name in names:
             path = runs / f"{key(family, module, sc_name, name)}.json"
@@ -204,13 +206,14 @@ def run_module(family: str, module: str, out: Path, fast: bool) -> dict[str, flo
             if resources is None:
                 resources = controller_resources(names, model_dir if "failure" not in ident
                                                  else None, tuning)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             row = closed_loop(name, resources, scen, driver)
             t_loops += time.perf_counter() - t0
+            c_loops += time.process_time() - c0
             _write(path, {"family": family, "module": module, "scenario": sc_name,
                           "controller": name, **row})
     if t_loops:
-        cost["loops_s"] = t_loops
+        cost["loops_s"], cost["loops_cpu_s"] = t_loops, c_loops
     if cost:
         cpath = runs / f"{key(family, module, 'cost')}.json"
         have = json.loads(cpath.read_text()) if cpath.is_file() else {}
@@ -228,7 +231,7 @@ def identify(family: str, module: str, work: Path, driver: Callable[[int], Any],
 
     sweep_dir = work / "sweep"
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         prof = load_profile(PROFILE, duration=FAST_SWEEP_S if fast else None)
         if sweep_dir.exists():
             shutil.rmtree(sweep_dir)
@@ -247,9 +250,11 @@ def identify(family: str, module: str, work: Path, driver: Callable[[int], Any],
         finally:
             writer.close(complete, "completed" if complete else "failed")
         cost["sweep_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        cost["sweep_cpu_s"] = time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
         summary = fit_module(sweep_dir, work / "model", fit_options())
         cost["fit_s"] = time.perf_counter() - t0
+        cost["fit_cpu_s"] = time.process_time() - c0
     except Exception as exc:  # a failure is a result here, reported per family
         return _failure(exc)
     gb = summary.greybox or {}
@@ -263,26 +268,39 @@ def identify(family: str, module: str, work: Path, driver: Callable[[int], Any],
 
 
 def tune_module(family: str, module: str, driver: Callable[[int], Any]) -> dict[str, Any]:
-    """``tecctl tune`` at its defaults, then its verification where the library has one."""
+    """``tecctl tune`` at its defaults: the test, then (where the library has
+    ``tecctl.control.verify.verify_gains``) its closed-loop check on the same open driver, as the
+    command does; gains that fail their check are not kept (the command writes none)."""
+    import importlib
+
+    from tecctl.commands.tune import tune
     from tecctl.control import autotune as at
 
+    try:
+        verify = importlib.import_module("tecctl.control.verify").verify_gains
+    except (ImportError, AttributeError):
+        verify = None
     opts = tune_options()
+    out: dict[str, Any] = {"verification": None}  # None: no check in the library yet
     try:
         with driver(opts["seed"]) as drv:
             res = at.autotune(drv, opts["method"], opts["rule"], opts["setpoint"], **opts["test"])
+            if verify is not None:
+                params = inspect.signature(tune).parameters
+                check = {k: params[c].default for k, c in (
+                    ("step_k", "check_step"), ("max_tries", "check_tries"),
+                    ("detune_factor", "detune")) if c in params}
+                try:
+                    res = verify(drv, res, opts["setpoint"], **check)
+                except Exception as exc:  # VerificationFailed: the command keeps no gains
+                    out["verification"] = {"passed": False, **_failure(exc)}
+                    return out
+                ver = getattr(res, "verification", None)
+                out["verification"] = {"passed": True, "tries": len(getattr(ver, "tries", []))}
         res.test["module"], res.test["preset"] = module, family
     except Exception as exc:
-        return _failure(exc)
-    out: dict[str, Any] = {"gains": res.to_dict()}
-    verify = getattr(at, "verify_gains", None)
-    if verify is None:
-        out["verification"] = None  # not on this branch: the report says so
-    else:
-        try:
-            v = verify(driver(opts["seed"]), res)
-            out["verification"] = v if isinstance(v, dict) else getattr(v, "__dict__", str(v))
-        except Exception as exc:
-            out["verification"] = _failure(exc)
+        return {**out, **_failure(exc)}
+    out["gains"] = res.to_dict()
     return out
 
 
@@ -553,10 +571,16 @@ def goals(fams: dict[str, Any], default: str) -> list[Goal]:
             a, b = st.get(s, (0, 0))
             hit, n = hit + a, n + b
     verified = [t.get("verification") for d in fams.values() for t in d["tune"].values()]
-    how = ("the closed-loop runs of `autotuned-pid` (no `verify_gains` in the library yet)"
-           if all(v is None for v in verified) else "`verify_gains` and the closed-loop runs")
-    rows.append((f"`tecctl tune` gains settle on their own check ({how})",
-                 f"{hit}/{n} runs settled", "100 %", "yes" if n and hit == n else "NO"))
+    if all(v is None for v in verified):
+        rows.append(("`tecctl tune` gains settle on their own check (no `verify_gains` in the "
+                     "library yet: the closed-loop runs of `autotuned-pid` stand in)",
+                     f"{hit}/{n} runs settled", "100 %", "yes" if n and hit == n else "NO"))
+    else:
+        passed = sum(1 for v in verified if v and v.get("passed"))
+        rows.append(("`tecctl tune` gains pass their own check (`verify_gains`), and their "
+                     "`autotuned-pid` runs settle",
+                     f"{passed}/{len(verified)} modules passed; {hit}/{n} runs settled", "100 %",
+                     "yes" if passed == len(verified) and n and hit == n else "NO"))
     return rows
 
 
@@ -625,16 +649,16 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
                                                             g.get("validation_rmse_truth_mk")])
                                                       or math.inf) > lim)
         structures = sorted({str(g.get("structure") or "three-node") for g in gbs})
-        tunes = list(d["tune"].values())
+        tunes = list(d["tune"].values())  # a failed check is not a tune failure: counted apart
         ver = [t.get("verification") for t in tunes]
         ver_s = ("not in the library" if all(v is None for v in ver)
-                 else f"{sum(1 for v in ver if v and 'failure' not in v)}/{len(ver)} ran")
+                 else f"{sum(1 for v in ver if v and v.get('passed'))}/{len(ver)} passed")
         refs = list(d["bound"].values())
         L.append(f"| {fam} | {len(ids)} | {sum(1 for g in gbs if g.get('ok'))}/{len(ids)} | "
                  f"{f(_median(g.get('validation_rmse_mk') for g in gbs), 1)} / "
                  f"{f(_median(g.get('validation_rmse_truth_mk') for g in gbs), 1)} | "
                  f"{lim:.1f} | {over} | {sum(1 for i in ids if 'failure' in i)} | "
-                 f"{', '.join(structures)} | {sum(1 for t in tunes if 'failure' in t)} | {ver_s} | "
+                 f"{', '.join(structures)} | {sum(1 for t in tunes if 'failure' in t and not t.get('verification'))} | {ver_s} | "
                  f"{f(_median(b.get('settling_s') for b in refs))} / "
                  f"{f(_median(b.get('reach_s') for b in refs))} |")
     fails = [(fam, c, x) for fam, d in s["families"].items() for c in names
@@ -647,10 +671,19 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
         L += [f"- {fam} `{c}` {x}" for fam, c, x in fails]
     cost = meta.get("cost") or {}
     if cost:
-        L.append("\n## Cost per module (measured in this run)\n")
+        L.append("\n## Cost per module (wall and CPU seconds, as measured when each stage ran)\n")
         L.append("| stage | median (s) | max (s) | modules |\n|---|---|---|---|")
         for stage, xs in cost.items():
             L.append(f"| {stage} | {f(_median(xs), 1)} | {f(_max(xs), 1)} | {len(xs)} |")
+        cpu = {k: v for k, v in cost.items() if k.endswith("_cpu_s")}
+        per_module = sum(_median(xs) or 0.0 for xs in (cpu or cost).values())
+        full = len(FAMILIES) * 12
+        L.append(f"\nA module costs ~{per_module:.0f} s of one core (sum of the CPU medians; "
+                 f"the families differ: see the max); the full run ({len(FAMILIES)} families × "
+                 f"12 modules) at this rate: ~{per_module * full / 2 / 60:.0f} min with "
+                 "`--workers 2` on two free cores. The wall times were taken with other work on the "
+                 f"machine (1-min load average {meta.get('load', 'n/a')} when the report was "
+                 "written); the CPU times do not depend on it.")
     L.append("\nFigure: `robustness_reference.png` (step settling over the time-optimal reference, "
              "per family and controller; the dashed line is 1.5×).\n")
     report.parent.mkdir(parents=True, exist_ok=True)
@@ -726,7 +759,8 @@ def main(argv: list[str] | None = None) -> None:
                        f"{os.cpu_count()} CPUs, Python {platform.python_version()}, "
                        f"--workers {args.workers}",
             "wall": "report only (from the cache)" if args.report_only else f"{wall:.0f} s",
-            "fast": args.fast, "cost": collect_cost(args.out)}
+            "fast": args.fast, "cost": collect_cost(args.out),
+            "load": f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"}
     write_report(args.out, args.report, families, meta)
     print(f"report: {args.report}")
 
