@@ -16,14 +16,17 @@ within ±``limit_a`` and changed only every control period (10 ms):
   the Peltier/Joule heat on a junction node and the conduction chains behind it within the drive
   range; assumed, not proved, for every family), so it is reported, not relied on.
 - ``settling_s``: the fastest settling (last exit from ±10 mK, staying inside to the end of the
-  horizon) with the overshoot past ``r`` held to ``overshoot_k`` (20 mK), over two input classes
-  searched exhaustively at the control period:
+  horizon) with the overshoot past ``r`` held to ``overshoot_k`` (20 mK), over three input
+  classes searched at the control period:
 
   * *bang–hold*: full current toward ``r`` for k1 periods, then the holding current of ``r``;
   * *bang–bang–hold*: full current for k1 periods, full current the other way for k2 ≤ k1
     periods, then the holding current;
   * *greedy dead-beat* (:func:`greedy_tail`): every period the current that, held ``lookahead``
-    periods (1, 2, 4), lands the sensed node on ``r`` — bounds.py's upper end on any plant.
+    periods (1, 4, 16), lands the sensed node on ``r`` (lookahead 1 is bounds.py's upper end, on
+    any plant; a longer one tames a node the current reaches only through another, where
+    one-period dead-beat rings); once in the band for 1 s the 16-period law recomputes only
+    every 10 periods (still an admissible input).
 
   It is an **achievable reference, an upper bound on the true optimum** (the optimum over all
   admissible inputs is no later), not a lower bound: a controller may beat it with a third
@@ -32,10 +35,10 @@ within ±``limit_a`` and changed only every control period (10 ms):
   presets :func:`tecctl.control.bounds.settling_bracket` certifies a bracket without the overshoot
   limit; tests/test_bounds_sim.py checks the two agree where they must.
 
-Search: k1 runs over every period until the full-current rise itself overshoots the limit (no
-continuation can then undo it); for each k1, k2 grows until a candidate undershoots out of the
-band after its switch (more reverse current only lowers the trajectory further: the same
-monotonicity). Each candidate branches from a snapshot of its prefix, and its hold tail stops as
+Search: the greedy laws first (their best settling prunes the rest); then k1 runs over every
+period until the full-current rise itself overshoots the limit (no continuation can then undo
+it); for each k1, k2 grows until a candidate undershoots out of the band after its switch (more
+reverse current only lowers the trajectory further: the same monotonicity). Each candidate branches from a snapshot of its prefix, and its hold tail stops as
 soon as it overshoots or leaves the band later than the best settling so far (it cannot win
 then), so only improving candidates are simulated to the horizon.
 """
