@@ -609,7 +609,10 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
          "greedy dead-beat inputs found by search at 10 ms — an achievable input, so an *upper* "
          "bound on the true optimum (a ratio ≤ 1.5 against it is necessary, not sufficient, for "
          "being within 1.5× of the optimum); `reach` is the first time the full current reaches "
-         "the band (a lower bound under the monotonicity the module docstring states).\n"]
+         "the band (a lower bound under the monotonicity the module docstring states). The "
+         "reference is an open-loop input on the true plant, noise-free: it knows what no "
+         "controller measures (on `lagged-sensor` the node itself moves in tens of ms while "
+         "the thermistor reads it 0.3 s late).\n"]
     L.append("\n## Goals\n")
     L.append("| goal | measured | target | met |\n|---|---|---|---|")
     L += [f"| {g} | {m} | {t} | {ok} |" for g, m, t, ok in s["goals"]]
@@ -623,8 +626,8 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
             r = d["controllers"][c]
             sbs = " / ".join(f"{a}/{b}" for a, b in r["settled_by_scenario"].values())
             st = [x for x in r["step_settling"] if x is not None]
-            note = (f"{r['not_within_record']} run(s) not settled within record"
-                    if r["not_within_record"] else "")
+            note = (f"{r['not_within_record']} run(s) not settled within record (band not "
+                    f"held ≥ {HELD_MIN_S:g} s before the end)" if r["not_within_record"] else "")
             if r["events"]:
                 note += f"; {len(r['events'])} run(s) with supervisor switches"
             if r["used"]:
@@ -676,9 +679,9 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
         for stage, xs in cost.items():
             L.append(f"| {stage} | {f(_median(xs), 1)} | {f(_max(xs), 1)} | {len(xs)} |")
         cpu = {k: v for k, v in cost.items() if k.endswith("_cpu_s")}
-        per_module = sum(_median(xs) or 0.0 for xs in (cpu or cost).values())
+        per_module = sum(statistics.fmean(xs) for xs in (cpu or cost).values() if xs)
         full = len(FAMILIES) * 12
-        L.append(f"\nA module costs ~{per_module:.0f} s of one core (sum of the CPU medians; "
+        L.append(f"\nA module costs ~{per_module:.0f} s of one core (sum of the CPU means; "
                  f"the families differ: see the max); the full run ({len(FAMILIES)} families × "
                  f"12 modules) at this rate: ~{per_module * full / 2 / 60:.0f} min with "
                  "`--workers 2` on two free cores. The wall times were taken with other work on the "
