@@ -13,10 +13,22 @@ and a non-zero exit; everything else is a bug and keeps its traceback.
      |    |    +-- DeviceError          the board answered with an error code
      |    +-- DriverTimeout         no (valid) reply in time, after retries
      +-- LimitTrip              a safety limit (current clamp, Tc window) stopped the run
+ +-- VerificationFailed     tuned gains failed their own closed-loop check (exit 5)
+exit codes of a fit that did not accept its module (no error): 6 rejected, 7 model unidentified,
+8 unchecked (``VERDICT_EXIT``)
  +-- DatabaseError          the calibration record (tecctl.db): unreadable, newer schema, locked
 """
 
 from __future__ import annotations
+
+#: exit codes of a fit whose module was not accepted (``tecctl fit --accept``): the fit worked,
+#: so no error line, but a line script that checks exit codes must not ship the module
+#: (5 is `tecctl tune`'s "gains failed their own check", :class:`VerificationFailed`)
+EXIT_REJECTED = 6  # the module is out of spec: a physical or closed-loop check failed
+EXIT_MODEL_UNIDENTIFIED = 7  # no model of the module validated (it may be fine): refit, resweep
+EXIT_UNCHECKED = 8  # the spec's checks could not run at all: nothing was accepted
+VERDICT_EXIT = {"pass": 0, "reject": EXIT_REJECTED, "model-unidentified": EXIT_MODEL_UNIDENTIFIED,
+                "unchecked": EXIT_UNCHECKED}
 
 
 class TecctlError(Exception):
@@ -64,6 +76,17 @@ class DriverTimeout(DriverError):
 
 class LimitTrip(TecctlError):
     exit_code = 4
+
+
+class VerificationFailed(TecctlError):
+    """``tecctl tune``'s gains failed their closed-loop check on every try (nothing written);
+    ``verification`` (a :class:`~tecctl.control.tuning.Verification`) holds the tries."""
+
+    exit_code = 5
+
+    def __init__(self, message: str, verification: object = None) -> None:
+        super().__init__(message)
+        self.verification = verification
 
 
 class DatabaseError(TecctlError):

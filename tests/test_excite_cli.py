@@ -83,7 +83,9 @@ def test_excite_json_writes_a_valid_log(runner: CliRunner, tmp_path: Path,
     assert summary["complete"] is True and summary["module"] == "SN0001"
     log = load_log(out)
     assert log.n_samples == 750 and len(log.runs()) == summary["runs"]
-    assert list(log.data) == BASE_COLUMNS + TRUTH_COLUMNS
+    # the sweep logs the board's sink temperature and terminal voltage beside the object's (NaN where
+    # a board does not report them): what acceptance's model-independent checks measure
+    assert list(log.data) == BASE_COLUMNS + TRUTH_COLUMNS + ["t_sink_c", "v_meas_v"]
     meta = log.meta
     assert meta["module"] == "SN0001" and meta["driver"] == "sim" and meta["preset"] == "paper"
     assert meta["profile"] == "calibration" and meta["sample_period_s"] == 0.1

@@ -14,6 +14,7 @@ from tecctl.commands.common import (
     InterfaceOpt,
     ModuleOpt,
     PresetOpt,
+    Terminated,
     err_console,
     error_edge,
 )
@@ -32,6 +33,9 @@ def emulate(
                    ] = False,
     host: Annotated[str, typer.Option(help="Address to listen on with --tcp.")] = "127.0.0.1",
     preset: PresetOpt = "paper",
+    defect: Annotated[str | None, typer.Option(
+        help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
+             "weak-bond; tecctl.plant.defects).")] = None,
     module: ModuleOpt = None,
     seed: Annotated[int, typer.Option(help="Sensor-noise seed.")] = 0,
     fault: Annotated[list[str] | None, typer.Option(
@@ -63,7 +67,7 @@ def emulate(
         if pty and tcp is not None:
             raise ConfigError("choose one of --tcp and --pty")
         stop = threading.Event()
-        server = make_emulator(board, tcp=tcp, pty=pty, host=host, preset=preset, module=module,
+        server = make_emulator(board, tcp=tcp, pty=pty, host=host, preset=preset, module=module, defect=defect,
                                seed=seed, faults=fault or [], fault_delay=fault_delay,
                                watchdog=watchdog, address=address, interface=interface,
                                channel=channel)
@@ -80,14 +84,26 @@ def emulate(
                     err_console.print("[yellow]link closed (disconnect fault); stopping[/]")
                     break
                 stop.wait(0.05)
+        except Terminated:
+            raise  # SIGTERM / SIGHUP: its own exit code (143 / 129) from the error edge
         except KeyboardInterrupt:
-            pass
+            pass  # Ctrl-C is how an interactive emulator is meant to stop
         finally:
-            server["stop"]()
+            shut_down(server)
+
+
+def shut_down(server: dict[str, Any]) -> None:
+    """A clean stop: the emulated output off first (as a board's power-down would), then the
+    link closed."""
+    try:
+        server["plant"].set_output(False)
+    finally:
+        server["stop"]()
 
 
 def make_emulator(board: str, *, tcp: int | None = None, pty: bool = False,
                   host: str = "127.0.0.1", preset: str = "paper", module: str | None = None,
+                  defect: str | None = None,
                   seed: int = 0, faults: list[str] | None = None, fault_delay: float = 0.5,
                   watchdog: float | None = None, address: int | None = None,
                   interface: str | None = None, channel: str | None = None,
@@ -98,7 +114,7 @@ def make_emulator(board: str, *, tcp: int | None = None, pty: bool = False,
 
     if watchdog is None:
         watchdog = 0.5 if board == "can" else 1.0
-    plant = PlantBoard(preset=preset, module=module, seed=seed, clock=clock, watchdog_s=watchdog)
+    plant = PlantBoard(preset=preset, module=module, defect=defect, seed=seed, clock=clock, watchdog_s=watchdog)
     if board == "can":
         import can
 

@@ -32,8 +32,9 @@ from tecctl.commands.common import (
     make_limits,
     out_console,
     print_json,
+    stop_reason,
 )
-from tecctl.errors import LimitTrip, TecctlError
+from tecctl.errors import DatabaseError, LimitTrip, TecctlError
 
 
 def excite(
@@ -44,6 +45,9 @@ def excite(
     driver: DriverOpt = "sim",
     module: ModuleOpt = None,
     preset: PresetOpt = "paper",
+    defect: Annotated[str | None, typer.Option(
+        help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
+             "weak-bond; tecctl.plant.defects).")] = None,
     duration: Annotated[float | None, typer.Option(help="Cap the total duration (s).")] = None,
     seed: Annotated[int | None, typer.Option(help="Override the profile's seed.")] = None,
     realtime: RealtimeOpt = False,
@@ -70,7 +74,7 @@ def excite(
     from tecctl.driver import get_driver_class
     from tecctl.log.writer import LogWriter
     from tecctl.profiles import load_profile
-    from tecctl.sweep import run_sweep
+    from tecctl.sweep import SENSOR_COLUMNS, run_sweep
 
     with error_edge():
         if duration is not None and duration <= 0:
@@ -79,17 +83,19 @@ def excite(
         prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
         cls = get_driver_class(driver)
         drv = build_driver(cls, limits, preset=preset, module=module, seed=prof.seed,
-                           realtime=realtime, port=port, address=address, baud=baud,
+                           realtime=realtime, defect=defect, port=port, address=address, baud=baud,
                            interface=interface, channel=channel, timeout=timeout)
         from tecctl.db import open_db, sweep_sha256, try_record
 
         record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
         meta = {
             "kind": "sweep", "module": module, "driver": driver, "preset": preset if cls.simulated else None,
+            "defect": defect,
             "profile": prof.name, "profile_source": prof.source, "profile_seed": prof.seed,
             "sample_period_s": prof.sample_period, "limits": limits.__dict__,
         }
-        writer = LogWriter(out, meta, with_truth=cls.simulated, force=force)
+        writer = LogWriter(out, meta, with_truth=cls.simulated, force=force,
+                           extra_columns=list(SENSOR_COLUMNS))
         n_total = sum(len(r.current) for r in prof.runs)
         complete, reason = False, "interrupted"
         try:
@@ -114,27 +120,34 @@ def excite(
         except TecctlError as exc:
             reason = f"{type(exc).__name__}: {exc}"
             raise
-        except KeyboardInterrupt:
-            reason = "interrupted (Ctrl-C)"
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (common.stop_signals)
+            reason = stop_reason(exc)
             raise
         except Exception as exc:
             reason = f"unexpected {type(exc).__name__}: {exc}"
             raise
         finally:
             writer.close(complete, reason, extra={"clamped_commands": drv.clamped_commands})
+            kept = writer.path  # OUT, or beside it when an incomplete run did not replace it
             _, why = try_record(record, "excite", serial=module, station=station, lot=lot,
                                 status="ok" if complete else "failed",
-                                error=None if complete else reason, log_path=out,
-                                log_sha256=sweep_sha256(out), metrics={"samples": writer.n_samples},
+                                error=None if complete else reason, log_path=kept,
+                                log_sha256=sweep_sha256(kept),
+                                metrics={"samples": writer.n_samples},
                                 details={"driver": driver, "profile": prof.name,
                                          "profile_seed": prof.seed, "preset": meta["preset"]})
             if record is not None:
                 record.close()
-            if why is not None:
-                err_console.print(f"[yellow]warning: sweep not recorded in the calibration "
-                                  f"record: {why}[/]")
             if not complete:
-                err_console.print(f"[yellow]{writer.n_samples} samples kept in {out} (marked incomplete)[/]")
+                if why is not None:  # the run's own error is the one line; this one is extra
+                    err_console.print(f"[yellow]warning: sweep not recorded in the calibration "
+                                      f"record: {why}[/]")
+                left = "" if kept == out else f"; {out} left as it was"
+                err_console.print(f"[yellow]{writer.n_samples} samples kept in {kept} "
+                                  f"(marked incomplete){left}[/]")
+        if why is not None:  # a sweep the record does not know is a lost record: fail
+            raise DatabaseError(f"sweep written to {out} but not recorded in the calibration "
+                                f"record: {why}")
         summary = {"path": str(out), "samples": res.samples, "runs": res.runs,
                    "duration_s": round(res.duration_s, 3), "driver": driver, "module": module,
                    "profile": prof.name, "complete": True}
