@@ -94,7 +94,9 @@ def tune_options() -> dict[str, Any]:
 
     d = {k: cli_default(tune, k) for k in ("method", "rule", "setpoint", "relay_a",
                                             "hysteresis_mk", "preroll", "seed")}
-    return {"method": d["method"], "rule": d["rule"], "setpoint": d["setpoint"], "seed": d["seed"],
+    # no --from-log: the command's own fallback for an unset --rule
+    rule = d["rule"] or "amigo"
+    return {"method": d["method"], "rule": rule, "setpoint": d["setpoint"], "seed": d["seed"],
             "test": {"preroll_s": d["preroll"], "relay_a": d["relay_a"],
                      "hysteresis_k": 1e-3 * d["hysteresis_mk"]}}
 
