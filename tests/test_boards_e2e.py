@@ -109,7 +109,9 @@ def check_sweep(result: Result, out: Path, samples: int) -> None:
     assert json.loads(result.stdout)["samples"] == samples
     log = load_log(out)  # validates: complete, columns, fixed period, finite values
     assert log.n_samples == samples and not log.has_truth
-    assert list(log.data) == BASE_COLUMNS  # a board has no simulator truth
+    # a board has no simulator truth; it logs its sink temperature and voltage where it reports
+    # them (NaN where not: acceptance's physical checks then say they could not run)
+    assert list(log.data) == BASE_COLUMNS + ["t_sink_c", "v_meas_v"]
     assert not any(c in log.data for c in TRUTH_COLUMNS)
     assert log.meta["device"]["driver"] == log.meta["driver"]
 
