@@ -14,12 +14,15 @@ from tecctl.cli import app
 from tecctl.control.build import build_controller
 from tecctl.control.controllers import PidController
 from tecctl.control.hybrid import (
+    BisectionInverter,
     HybridController,
     LagHistory,
     ReferenceModel,
     RowModel,
     SurrogateInverter,
     blend_weights,
+    paper_hybrid,
+    pull_hybrid,
 )
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.metrics import compute_metrics
@@ -240,3 +243,82 @@ def test_control_and_tune_reject_bad_limits_in_one_line(tmp_path) -> None:
         res = runner.invoke(app, args)
         assert res.exit_code == 2 and "invalid safety limits" in res.output
         assert "Traceback" not in res.output
+
+
+def _curved(u: np.ndarray) -> np.ndarray:
+    return 0.2 + 6.0 * u + 1.5 * u * u + 0.3 * np.sin(3.0 * u)
+
+
+def test_bisection_inverter_is_the_papers_bounded_bisection() -> None:
+    """Against the closed-form-free root of a monotonic curved model found by a 40-level
+    bisection: within the tolerance, in the paper's 10-15 iterations; unreachable targets take
+    the nearer bound."""
+    inv = BisectionInverter(1.5, tol_a=5e-4)
+    deep = BisectionInverter(1.5, tol_a=1e-12)
+    for target in np.linspace(-3.0, 8.0, 23):
+        u = inv.solve(float(target), _curved)
+        assert 10 <= inv.iterations <= 15
+        assert u == pytest.approx(deep.solve(float(target), _curved), abs=5e-4)
+    assert inv.solve(1e3, _curved) == 1.5 and inv.solve(-1e3, _curved) == -1.5
+    assert inv.iterations == 0
+
+
+def test_grid_inverter_agrees_with_the_bisection() -> None:
+    """The +pull hybrid's one-pass grid search against the paper's bisection."""
+    grid, bis = SurrogateInverter(), BisectionInverter(tol_a=1e-9)
+    for target in np.linspace(-3.0, 8.0, 23):
+        assert grid.solve(float(target), _curved) == pytest.approx(
+            bis.solve(float(target), _curved), abs=2e-3)
+
+
+def test_paper_reference_asks_for_the_trajectory_slope_only() -> None:
+    """Without a pull the desired rate is the shaped setpoint's slope, whatever the measurement."""
+    a, b = ReferenceModel(tau_s=0.5, max_rate_ks=2.0), ReferenceModel(tau_s=0.5, max_rate_ks=2.0)
+    a.reset(25.0)
+    b.reset(25.0)
+    for k in range(300):
+        ra, rate_a = a.update(27.0, 25.0, 0.01)       # the plant never moves
+        rb, rate_b = b.update(27.0, 25.0 + 0.01 * k, 0.01)
+        assert (ra, rate_a) == (rb, rate_b)
+    # first-order approach once the rate limit no longer binds
+    assert rate_a == pytest.approx((27.0 - (ra - rate_a * 0.01)) / 0.5)
+
+
+def _one_node_rows(rows: np.ndarray) -> np.ndarray:
+    p = OneNodeParams(a=0.02, r=0.5, q=0.3, k=0.1, t_amb=25.0)
+    return onenode_dtdt(p, rows[:, 1], rows[:, 2])
+
+
+def test_paper_hybrid_blends_and_feeds_back_on_the_setpoint_error() -> None:
+    """Right after a 2 K step the paper's hybrid sees |r − T| = 2 K > 1 K (a_fb = 0.8) and its PID
+    acts on r − T; the +pull hybrid's blend and PID see the trajectory error r_f − T (small)."""
+    paper, pull = paper_hybrid(_one_node_rows, "p"), pull_hybrid(_one_node_rows, "q")
+    assert isinstance(paper.inverter, BisectionInverter)
+    assert isinstance(pull.inverter, SurrogateInverter)
+    for c in (paper, pull):
+        c.reset(25.0, 0.0)
+        c.update(27.0, 25.0, 0.0, 0.01)
+    assert paper.last["alpha_ff"] == pytest.approx(0.2)
+    assert pull.last["alpha_ff"] > 0.75
+    assert paper.last["u_fb"] > 10 * abs(pull.last["u_fb"])
+
+
+class _FakePredictor:
+    variant = "pinn"
+    lag_s = 0.5
+
+    def __init__(self) -> None:
+        self.meta = {"target_stencil": "central"}
+
+    def dtdt(self, **kw: object) -> np.ndarray:
+        return np.asarray(kw["u"], dtype=float)
+
+
+def test_registry_builds_the_paper_hybrid_and_the_pull_variant_apart() -> None:
+    res = ControllerResources(surrogates={"pinn": _FakePredictor()})
+    paper, pull = build_controller("pinn+pid", res), build_controller("pinn+pid+pull", res)
+    assert isinstance(paper, HybridController) and isinstance(pull, HybridController)
+    assert not paper.feedback_on_trajectory and paper.reference.tau_track_s is None
+    assert isinstance(paper.inverter, BisectionInverter)
+    assert pull.feedback_on_trajectory and pull.reference.tau_track_s is not None
+    assert (paper.name, pull.name) == ("pinn+pid", "pinn+pid+pull")

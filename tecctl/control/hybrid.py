@@ -1,11 +1,15 @@
-"""The paper's hybrid controller (section 3.3) and its parts: ``<variant>+pid`` for every
-``tecctl fit`` surrogate variant (``pinn+pid``, the paper's proposal, ``nn+pid``, ``physfeat+pid``,
-``arxk+pid``, ``arx+pid``, ``ridge+pid``).
+"""The paper's hybrid controller (section 3.3) and tecctl's variant of it, for every ``tecctl fit``
+surrogate variant (``pinn``, the paper's proposal, ``nn``, ``physfeat``, ``arxk``, ``arx``, ``ridge``):
 
-u = a_ff·u_ff + a_fb·u_fb: u_ff from inverting the surrogate (:class:`SurrogateInverter` on a
-:class:`RateModel`) for the desired rate of a :class:`ReferenceModel` trajectory, u_fb from the PID
-on the trajectory error. The blend: a_fb = 0.8 for |e| > 1.0 K, a_ff = 0.8 for |e| < 0.05 K,
-linear in between, a_ff + a_fb = 1; the PID integrator is separated while the error is large.
+- ``<variant>+pid``, the paper's algorithm: u = a_ff·u_ff + a_fb·u_fb, u_ff from a bounded
+  bisection (:class:`BisectionInverter`) of the surrogate (a :class:`RateModel`) for the slope of
+  the setpoint trajectory (:class:`ReferenceModel` without pull), u_fb from the PID on the
+  setpoint error r − T. The blend: a_fb = 0.8 for |e| > 1.0 K, a_ff = 0.8 for |e| < 0.05 K,
+  linear in between, a_ff + a_fb = 1; the PID integrator is separated while the error is large.
+- ``<variant>+pid+pull``, tecctl's addition: the same blend and PID, but both on the trajectory
+  error r_f − T, and the surrogate asked for the trajectory's slope plus a proportional-integral
+  pull of the measurement onto the trajectory, inverted with the one-pass grid search
+  (:class:`SurrogateInverter`, one batched network call per cycle instead of 13).
 """
 
 from __future__ import annotations
@@ -226,38 +230,91 @@ class SurrogateInverter:
         return float(best)
 
 
+class BisectionInverter:
+    """The paper's inversion (section 3.3): a bounded bisection over ±limit for the current whose
+    predicted future dT/dt equals the target, stopped when the bracket is narrower than
+    ``tol_a``. The default 0.5 mA takes 13 halvings of the 3 A range (the paper: "typically
+    10-15 iterations"), each one network evaluation. When the prediction does not change sign
+    over the range (an unreachable target), the bound whose prediction is closest is returned.
+    ``iterations`` holds the count of the last solve."""
+
+    def __init__(self, limit_a: float = 1.5, tol_a: float = 5e-4) -> None:
+        if tol_a <= 0:
+            raise ValueError("the bisection tolerance must be positive")
+        self.limit_a = limit_a
+        self.tol_a = tol_a
+        self.last_u = 0.0  # interface of SurrogateInverter (the loop seeds it at reset)
+        self.iterations = 0
+        self._bounds = np.array([-limit_a, limit_a])
+        self._one = np.zeros(1)
+
+    def solve(self, target: float, f: Callable[[np.ndarray], np.ndarray]) -> float:
+        r_lo, r_hi = (float(v) - target for v in f(self._bounds))
+        lo, hi = -self.limit_a, self.limit_a
+        self.iterations = 0
+        if (r_lo < 0) == (r_hi < 0):
+            u = lo if abs(r_lo) <= abs(r_hi) else hi
+        else:
+            while hi - lo > self.tol_a:
+                mid = 0.5 * (lo + hi)
+                self._one[0] = mid
+                r_mid = float(f(self._one)[0]) - target
+                self.iterations += 1
+                if (r_mid < 0) == (r_lo < 0):
+                    lo, r_lo = mid, r_mid
+                else:
+                    hi = mid
+            u = 0.5 * (lo + hi)
+        self.last_u = u
+        return u
+
+
+Inverter = SurrogateInverter | BisectionInverter
+
+
 class ReferenceModel:
-    """The reference trajectory the hybrid controller follows and asks the surrogate to realise.
+    """The setpoint trajectory whose rate the hybrid controller asks the surrogate to realise.
 
     The setpoint r is shaped into a trajectory r_f by a first-order filter with time constant
-    ``tau_s``, its rate limited to ``max_rate_ks``; the desired rate handed to the inversion is
-    the trajectory's own slope plus a gentle pull of the measurement onto it::
+    ``tau_s``, its rate limited to ``max_rate_ks``. The paper's hybrids (``tau_track_s=None``)
+    hand the inversion the trajectory's own slope and nothing else::
 
         dr_f/dt = clip((r − r_f) / tau_s, −max_rate, +max_rate)
-        e_f     = r_f − T
+        dT*/dt  = dr_f/dt
+
+    tecctl's ``<variant>+pid+pull`` adds a pull of the measurement onto the trajectory
+    (e_f = r_f − T), proportional and, with ``tau_int_s``, integral (clamped to ±int_limit K/s)::
+
         dT*/dt  = dr_f/dt + e_f / tau_track_s + ∫ e_f dt / (tau_track_s · tau_int_s)
 
-    The PID and the blend then act on the trajectory error e_f (a two-degree-of-freedom design):
-    the feedforward carries the planned transient, the PID what the model misses. The integral
-    pull (clamped to ±int_limit K/s) is what removes the offset that the paper's blend otherwise
-    leaves: at small error u = 0.8·u_ff + 0.2·u_fb, and a PID integrator still holding the old
-    operating point biases u for as long as Ki = 0.08 takes to forget it (minutes). At rest the
-    desired rate is 0 K/s, i.e. the surrogate's holding current. Defaults: 0.25 s, 4 K/s, 0.07 s,
-    2 s — chosen on the paper preset (module SN0001, full-budget PINN) from a small grid over
-    (0.15-0.5 s, 2-6 K/s, 0.07-0.15 s, 1.5-2 s): faster pulls amplify the 2 mK sensor noise
-    through the inversion (p-p 3.3 -> 4.3 mK), slower ones weaken disturbance rejection (peak
-    153 -> 257 mK) and slow the settling (1.2 -> 2.4 s).
+    The integral pull removes the offset that the paper's blend otherwise leaves: at small error
+    u = 0.8·u_ff + 0.2·u_fb, so any bias of the surrogate's holding current is only 20 % corrected
+    by the PID. At rest the desired rate is 0 K/s plus the pull. The defaults are
+    :data:`PULL_DEFAULTS` (tuned by ``benchmarks/tune_hybrid.py`` on modules SN1001-SN1004, none
+    of which a report evaluates).
     """
 
-    def __init__(self, tau_s: float = 0.25, max_rate_ks: float = 4.0, tau_track_s: float = 0.07,
-                 tau_int_s: float | None = 2.0, int_limit_ks: float = 0.5) -> None:
-        self.tau_s = tau_s
-        self.max_rate_ks = max_rate_ks
+    def __init__(self, tau_s: float | None = None, max_rate_ks: float | None = None,
+                 tau_track_s: float | None = None, tau_int_s: float | None = None,
+                 int_limit_ks: float = 0.5) -> None:
+        self.tau_s = PAPER_TRAJECTORY["tau_s"] if tau_s is None else tau_s
+        self.max_rate_ks = PAPER_TRAJECTORY["max_rate_ks"] if max_rate_ks is None else max_rate_ks
         self.tau_track_s = tau_track_s
         self.tau_int_s = tau_int_s
         self.int_limit_ks = int_limit_ks
         self.r_f = 0.0
         self.integral = 0.0
+
+    @classmethod
+    def with_pull(cls, tau_s: float | None = None, max_rate_ks: float | None = None,
+                  tau_track_s: float | None = None, tau_int_s: float | None = None
+                  ) -> ReferenceModel:
+        """The trajectory of ``<variant>+pid+pull``; unset arguments from :data:`PULL_DEFAULTS`."""
+        d = PULL_DEFAULTS
+        return cls(d["tau_s"] if tau_s is None else tau_s,
+                   d["max_rate_ks"] if max_rate_ks is None else max_rate_ks,
+                   d["tau_track_s"] if tau_track_s is None else tau_track_s,
+                   d["tau_int_s"] if tau_int_s is None else tau_int_s)
 
     def reset(self, temp: float) -> None:
         self.r_f = temp
@@ -267,31 +324,51 @@ class ReferenceModel:
         """Advance the trajectory by ``dt``; returns (r_f, desired dT/dt)."""
         rate = min(max((setpoint - self.r_f) / self.tau_s, -self.max_rate_ks), self.max_rate_ks)
         self.r_f += rate * dt
+        if self.tau_track_s is None:
+            return self.r_f, rate
         e = self.r_f - temp
         pull = e / self.tau_track_s
         if self.tau_int_s is not None:
-            # integral pull: removes the offset a biased model (or the blend with a PID whose
-            # integrator still holds the old operating point) would leave
             self.integral += e * dt / (self.tau_track_s * self.tau_int_s)
             self.integral = min(max(self.integral, -self.int_limit_ks), self.int_limit_ks)
             pull += self.integral
         return self.r_f, rate + pull
 
 
+#: the setpoint trajectory of the paper's hybrids (the paper gives none): chosen by
+#: ``benchmarks/tune_hybrid.py`` on SN1001-SN1004 (see benchmarks/reports/tune_hybrid.md)
+PAPER_TRAJECTORY: dict[str, float] = {"tau_s": 0.25, "max_rate_ks": 4.0}
+#: the trajectory and pull of ``<variant>+pid+pull`` (and the estimator-fed hybrids), chosen by
+#: ``benchmarks/tune_hybrid.py`` on SN1001-SN1004
+PULL_DEFAULTS: dict[str, float] = {"tau_s": 0.25, "max_rate_ks": 4.0, "tau_track_s": 0.07,
+                                   "tau_int_s": 2.0}
+
+
 class HybridController(Controller):
-    """u = a_ff·u_ff + a_fb·u_fb (paper section 3.3), on the trajectory of :class:`ReferenceModel`."""
+    """u = a_ff·u_ff + a_fb·u_fb (paper section 3.3).
+
+    Two readings, chosen by the constructor (use :func:`paper_hybrid` / :func:`pull_hybrid`):
+
+    - the paper's (``feedback_on_trajectory=False``): the PID and the blend act on the setpoint
+      error r − T, the feedforward inverts the trajectory's slope by bisection;
+    - tecctl's ``+pull`` (the default, also under the estimator-fed hybrids): the PID and the
+      blend act on the trajectory error r_f − T (a two-degree-of-freedom design), the
+      feedforward inverts slope + pull (:class:`ReferenceModel`) with the one-pass grid search.
+    """
 
     def __init__(self, model: RateModel | RawModel, name: str, gains: Gains | None = None,
-                 dt: float = 0.01, reference: ReferenceModel | None = None) -> None:
+                 dt: float = 0.01, reference: ReferenceModel | None = None,
+                 feedback_on_trajectory: bool = True, inverter: Inverter | None = None) -> None:
         super().__init__()
         g = gains or Gains()
         self.name = name
         self.limit_a = g.limit_a
         self.model = model if isinstance(model, RateModel) else RowModel(model)
         self.pid = PID(g.kp, g.ki, g.kd, limit_a=g.limit_a, separation_band_k=g.separation_band_k)
-        self.inverter = SurrogateInverter(g.limit_a)
+        self.inverter: Inverter = inverter or SurrogateInverter(g.limit_a)
         self.history = LagHistory(self.model.lag_s, dt)
-        self.reference = reference or ReferenceModel()
+        self.reference = reference or ReferenceModel.with_pull()
+        self.feedback_on_trajectory = feedback_on_trajectory
         self.t = 0.0
 
     def reset(self, measurement: float, current: float) -> None:
@@ -309,22 +386,46 @@ class HybridController(Controller):
         r_f, target = self.reference.update(setpoint, measurement, dt)
         t, hist, model = self.t, self.history, self.model
         u_ff = self.inverter.solve(target, lambda u: model.rates(u, t, measurement, hist))
-        u_fb = float(self.pid.update(r_f, measurement, dt))
-        a_ff, a_fb = blend_weights(abs(r_f - measurement))
+        r_fb = r_f if self.feedback_on_trajectory else setpoint
+        u_fb = float(self.pid.update(r_fb, measurement, dt))
+        a_ff, a_fb = blend_weights(abs(r_fb - measurement))
         u = float(np.clip(a_ff * u_ff + a_fb * u_fb, -self.limit_a, self.limit_a))
         self.last = {"u_ff": u_ff, "u_fb": u_fb, "alpha_ff": a_ff, "r_f": r_f}
         return u
 
 
-def _surrogate_builder(variant: str) -> Any:
+def paper_hybrid(model: RateModel | RawModel, name: str, gains: Gains | None = None,
+                 dt: float = 0.01) -> HybridController:
+    """The paper's hybrid: slope of the setpoint trajectory only, PID and blend on r − T, the
+    PID's integral separation, bisection inversion."""
+    limit = (gains or Gains()).limit_a
+    return HybridController(model, name, gains, dt, reference=ReferenceModel(),
+                            feedback_on_trajectory=False, inverter=BisectionInverter(limit))
+
+
+def pull_hybrid(model: RateModel | RawModel, name: str, gains: Gains | None = None,
+                dt: float = 0.01) -> HybridController:
+    """tecctl's ``+pull`` hybrid: trajectory pull and feedback on the trajectory error, grid
+    inversion (see :class:`ReferenceModel` and :class:`HybridController`)."""
+    return HybridController(model, name, gains, dt, reference=ReferenceModel.with_pull())
+
+
+def _surrogate_builder(variant: str, pull: bool) -> Any:
+    make = pull_hybrid if pull else paper_hybrid
+    name = f"{variant}+pid+pull" if pull else f"{variant}+pid"
+
     def build(res: ControllerResources, _state: object) -> Controller:
-        return HybridController(SurrogateRateModel(res.surrogates[variant]), f"{variant}+pid",
-                                res.gains, dt=res.dt)
+        return make(SurrogateRateModel(res.surrogates[variant]), name, res.gains, dt=res.dt)
     return build
 
 
 for _variant in SURROGATE_VARIANTS:
     register(ControllerSpec(
-        f"{_variant}+pid", frozenset({surrogate_need(_variant)}), _surrogate_builder(_variant),
-        f"the paper's hybrid: feedforward from inverting the {_variant.upper()} surrogate, "
-        "blended with the PID"))
+        f"{_variant}+pid", frozenset({surrogate_need(_variant)}), _surrogate_builder(_variant, False),
+        f"the paper's hybrid: feedforward from inverting the {_variant.upper()} surrogate by "
+        "bisection for the setpoint trajectory's rate, blended with the PID"))
+    register(ControllerSpec(
+        f"{_variant}+pid+pull", frozenset({surrogate_need(_variant)}),
+        _surrogate_builder(_variant, True),
+        f"tecctl's hybrid: the {_variant.upper()} feedforward asked for the trajectory's rate plus "
+        "a proportional-integral pull onto it, PID on the trajectory error"))

@@ -61,6 +61,7 @@ _MODULES: dict[str, str] = {
     "pid": "tecctl.control.controllers",
     "is-pid": "tecctl.control.controllers",
     **{f"{v}+pid": "tecctl.control.hybrid" for v in SURROGATE_VARIANTS},
+    **{f"{v}+pid+pull": "tecctl.control.hybrid" for v in SURROGATE_VARIANTS},
     "ukf+ff+pid": "tecctl.control.estimated",
     "ekf+ff+pid": "tecctl.control.estimated",
     "autotuned-pid": "tecctl.control.autotune",
