@@ -1,19 +1,27 @@
 """Reproduce the seed paper's Table 4 (closed loop, section 5.4) on our simulator.
 
-    python benchmarks/control.py --out reports/control [--budget 100%] [--copy-to benchmarks/reports]
+    python benchmarks/control.py [--out reports/control] [--budget 100%] [--models DIR]
+                                 [--copy-to benchmarks/reports] [--fast]
 
 Sweeps module SN0001 on the ``paper`` preset with the ``calibration`` profile, fits the PINN and
 the NN (``tecctl fit --model both``), then runs every controller on the three scenarios (step,
-tracking, disturbance) against the same simulated module, and writes ``control.md`` (Table 4 side
-by side with the paper, the headline ratios, per-cycle compute and wall times), ``results.json``
-and one Fig. 5-7 style PNG per scenario.
+tracking, disturbance) against the same simulated module, and writes the whole ``control.md``
+(header included: Table 4 side by side with the paper for the paper's four controllers, tecctl's
+additions as their own rows, an ablation of what each addition buys, the headline ratios, the
+fixed PID on the nominal plant, per-cycle compute and wall times), ``results.json`` and one
+Fig. 5-7 style PNG per scenario. The hybrids' free constants were tuned on SN1001-SN1004
+(``benchmarks/tune_hybrid.py``), never on the module reported here. ``--fast``: a capped sweep,
+20 training epochs, short records and three controllers, for the test suite (the structure of
+the report, not its numbers).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -21,11 +29,23 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tecctl.control.build import build_controller
-from tecctl.control.loop import run_closed_loop
+from tecctl.control.controllers import Controller, PidController
+from tecctl.control.hybrid import (
+    PAPER_TRAJECTORY,
+    PULL_DEFAULTS,
+    BisectionInverter,
+    HybridController,
+    ReferenceModel,
+    SurrogateRateModel,
+)
+from tecctl.control.loop import LoopResult, run_closed_loop
+from tecctl.control.metrics import BAND_K
 from tecctl.control.plots import plot_runs
 from tecctl.control.registry import ControllerResources, NoiseOptions
-from tecctl.control.scenarios import load_scenario
+from tecctl.control.scenarios import Scenario, load_scenario
 from tecctl.surrogate.infer import load_predictor
 from tecctl_drivers.sim import SimDriver
 
@@ -41,10 +61,18 @@ PAPER_T4: dict[str, dict[str, tuple[float | None, ...]]] = {
 }
 PAPER_HEADLINES = {"settling": -60.0, "tracking_rmse": -69.0, "disturbance_peak": -74.0}
 PAPER_CONTROLLERS = ["pid", "is-pid", "nn+pid", "pinn+pid"]
-# tecctl's additions (hidden-node estimation issue): feedforward from the identified three-node
-# model at the Kalman-estimated state, PID on the filtered Tc
+# tecctl's additions: the hybrid with the trajectory pull, and the hidden-node estimation issue's
+# feedforward from the identified three-node model at the Kalman-estimated state
+PULL = ["nn+pid+pull", "pinn+pid+pull"]
 ESTIMATED = ["ukf+ff+pid", "ekf+ff+pid"]
 SCENARIOS = ["step", "tracking", "disturbance"]
+#: the step record: the paper's Fig. 5 is 60 s; ours runs long enough that the slowest
+#: controller compared (the fixed PID, ±10 mK) can be seen holding the band
+STEP_RECORD_S = 125.0
+#: a settling or recovery time counts only if the band then holds this long before the next event
+#: or the end of the record; otherwise the row says "not settled within the record"
+HOLD_S = 10.0
+NOT_SETTLED = "not settled within the record"
 
 
 def run(cmd: list[str]) -> None:
@@ -65,6 +93,100 @@ def pct(new: float, old: float) -> str:
     return f"{100.0 * (new - old) / old:+.0f} %"
 
 
+def settle_hold(t: np.ndarray, e: np.ndarray, start: float, end: float, band: float
+                ) -> tuple[float, float]:
+    """(time from ``start`` until |e| stays inside ``band`` up to ``end``, how long it then holds
+    before ``end``); (NaN, 0) if it is outside at the end. ``t``, ``e``: shape (n,)."""
+    m = (t >= start) & (t < end)
+    tw, ew = t[m], e[m]
+    outside = np.flatnonzero(np.abs(ew) > band)
+    if outside.size == 0:
+        return 0.0, float(end - start)
+    last = int(outside[-1])
+    if last == len(ew) - 1:
+        return math.nan, 0.0
+    return float(tw[last + 1] - start), float(end - tw[last + 1])
+
+
+def judged(res: LoopResult, scen: Scenario) -> dict[str, Any]:
+    """Settling (±10 mK and 2 % of each step) and disturbance recovery with the report's rule:
+    each counts only when the band then holds for HOLD_S before the next event or the end."""
+    t = res.t
+    tc = res.tc_true if res.tc_true is not None else res.tc_meas
+    e = tc - scen.setpoint_array(t)
+    events = [*scen.events(), scen.duration]
+    out: dict[str, Any] = {}
+    changes = scen.setpoints[1:]
+    if changes:
+        prev = scen.setpoints[0][1]
+        per: list[dict[str, float]] = []
+        for ts, v in changes:
+            nxt = min(ev for ev in events if ev > ts)
+            row = {}
+            for key, band in (("s10", BAND_K), ("s2", max(0.02 * abs(v - prev), 1e-6))):
+                st, hold = settle_hold(t, e, ts, nxt, band)
+                row[key] = st if hold >= HOLD_S else math.nan
+                row[key + "_hold"] = hold
+            per.append(row)
+            prev = v
+        for key in ("s10", "s2"):
+            vals = [p[key] for p in per]
+            out[key] = vals[-1] if len(vals) == 1 else (
+                float(np.mean(vals)) if not any(map(math.isnan, vals)) else math.nan)
+            out[key + "_hold_min"] = min(p[key + "_hold"] for p in per)
+    if scen.disturbances:
+        recs, holds = [], []
+        for d in scen.disturbances:
+            nxt = min(ev for ev in events if ev > d.start)
+            st, hold = settle_hold(t, e, d.start, nxt, BAND_K)
+            recs.append(st if hold >= HOLD_S else math.nan)
+            holds.append(hold)
+        out["recovery"] = max(recs) if not any(map(math.isnan, recs)) else math.nan
+        out["recovery_hold_min"] = min(holds)
+    return out
+
+
+def sv(v: float) -> str:
+    """A settling/recovery cell under the report's rule."""
+    return NOT_SETTLED if math.isnan(v) else f"{v:.1f}"
+
+
+def scenarios(fast: bool) -> dict[str, Scenario]:
+    sc = {s: load_scenario(s) for s in SCENARIOS}
+    sc["step"] = dataclasses.replace(sc["step"], duration=STEP_RECORD_S,
+                                     description=sc["step"].description.replace(
+                                         "60 s", f"{STEP_RECORD_S - 5:.0f} s record"))
+    if fast:
+        sc["step"] = dataclasses.replace(sc["step"], duration=20.0)
+        sc["tracking"] = dataclasses.replace(sc["tracking"], duration=35.0,
+                                             setpoints=sc["tracking"].setpoints[:2])
+        sc["disturbance"] = dataclasses.replace(sc["disturbance"], duration=45.0,
+                                                disturbances=sc["disturbance"].disturbances[:1])
+    return sc
+
+
+def ablation_controllers(pinn: Any) -> dict[str, Any]:
+    """From the paper's pinn+pid to tecctl's pinn+pid+pull, one addition at a time."""
+    def model() -> SurrogateRateModel:
+        return SurrogateRateModel(pinn)
+    pt, pd = PAPER_TRAJECTORY, PULL_DEFAULTS
+    traj = {"tau_s": pd["tau_s"], "max_rate_ks": pd["max_rate_ks"]}
+    return {
+        "pinn+pid (the paper's)": lambda: HybridController(
+            model(), "a0", reference=ReferenceModel(**pt), feedback_on_trajectory=False,
+            inverter=BisectionInverter()),
+        "+ PID and blend on the trajectory error r_f − T": lambda: HybridController(
+            model(), "a1", reference=ReferenceModel(**traj), inverter=BisectionInverter()),
+        "+ proportional pull e_f / τ_track": lambda: HybridController(
+            model(), "a2", reference=ReferenceModel(**traj, tau_track_s=pd["tau_track_s"]),
+            inverter=BisectionInverter()),
+        "+ integral pull (= pinn+pid+pull, bisection)": lambda: HybridController(
+            model(), "a3", reference=ReferenceModel.with_pull(), inverter=BisectionInverter()),
+        "pinn+pid+pull (grid + quadratic inversion)": lambda: HybridController(
+            model(), "a4", reference=ReferenceModel.with_pull()),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("reports/control"))
@@ -73,24 +195,27 @@ def main() -> None:
     ap.add_argument("--budget", default="100%")
     ap.add_argument("--models", type=Path, default=None,
                     help="reuse a `tecctl fit --model both` directory instead of fitting")
-    ap.add_argument("--controllers", default=",".join(PAPER_CONTROLLERS + ESTIMATED))
+    ap.add_argument("--controllers", default=None)
     ap.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the closed loops")
+    ap.add_argument("--fast", action="store_true", help="structure only (for the test suite)")
     args = ap.parse_args()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     tecctl = [sys.executable, "-m", "tecctl"]
     timings: dict[str, float] = {}
+    load_start = os.getloadavg()[0]
 
     models_dir = args.models
     if models_dir is None:
         log_dir, models_dir = out / "sweep", out / "models"
         t0 = time.perf_counter()
         run([*tecctl, "excite", "--profile", "calibration", "--preset", "paper", "--module",
-             args.module, "--out", str(log_dir), "--force", "--json"])
+             args.module, "--out", str(log_dir), "--force", "--json",
+             *(["--duration", "900"] if args.fast else [])])
         timings["sweep_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         run([*tecctl, "fit", str(log_dir), "--budget", args.budget, "--model", "both", "--out",
-             str(models_dir), "--force", "--json"])
+             str(models_dir), "--force", "--json", *(["--max-epochs", "20"] if args.fast else [])])
         timings["fit_s"] = time.perf_counter() - t0
     resources = ControllerResources(
         surrogates={k: load_predictor(models_dir / k) for k in ("pinn", "nn")})
@@ -106,11 +231,15 @@ def main() -> None:
     except Exception as exc:  # no grey-box in the artifact: the estimator rows are skipped
         print(f"no grey-box model ({exc}); skipping {', '.join(ESTIMATED)}", flush=True)
 
-    names = [c.strip() for c in args.controllers.split(",")
+    default = ["pid", "pinn+pid", "pinn+pid+pull"] if args.fast else \
+        PAPER_CONTROLLERS + PULL + ESTIMATED
+    wanted = args.controllers.split(",") if args.controllers else default
+    names = [c.strip() for c in wanted
              if c.strip() not in ESTIMATED or resources.greybox is not None]
-    results: dict[str, dict[str, dict[str, float]]] = {}
+    scens = scenarios(args.fast)
+    results: dict[str, dict[str, dict[str, Any]]] = {}
     for scen_name in SCENARIOS:
-        scen = load_scenario(scen_name)
+        scen = scens[scen_name]
         runs = {}
         results[scen_name] = {}
         for name in names:
@@ -121,15 +250,38 @@ def main() -> None:
                 res = run_closed_loop(drv, ctrl, scen)
             wall = time.perf_counter() - t0
             runs[name] = res
-            results[scen_name][name] = {**res.metrics, **res.timing(), "wall_s": wall}
-            print(f"{scen_name:12s} {name:10s} " + " ".join(
+            results[scen_name][name] = {**res.metrics, **res.timing(), **judged(res, scen),
+                                        "wall_s": wall}
+            print(f"{scen_name:12s} {name:14s} " + " ".join(
                 f"{k}={v:.2f}" for k, v in res.metrics.items() if isinstance(v, float)), flush=True)
         plot_runs(runs, f"{scen.name}: {scen.description}", out / f"control_{scen_name}.png")
 
+    ablation: dict[str, dict[str, dict[str, Any]]] = {}
+    for label, make in ablation_controllers(resources.surrogates["pinn"]).items():
+        ablation[label] = {}
+        for scen_name in SCENARIOS:
+            scen = scens[scen_name]
+            drv = SimDriver(preset="paper", module=args.module, seed=args.seed)
+            ctrl: Controller = make()
+            with drv:
+                res = run_closed_loop(drv, ctrl, scen)
+            ablation[label][scen_name] = {**res.metrics, **judged(res, scen)}
+        print(f"ablation {label}", flush=True)
+
+    # the fixed PID's step on the nominal plant (no serial: the preset without module spread)
+    drv = SimDriver(preset="paper", module=None, seed=args.seed)
+    with drv:
+        res = run_closed_loop(drv, PidController(), scens["step"])
+    nominal = {**res.metrics, **judged(res, scens["step"])}
+
+    env = {"load_start": load_start, "load_end": os.getloadavg()[0], "cpus": os.cpu_count()}
     (out / "results.json").write_text(json.dumps(
-        {"module": args.module, "budget": args.budget, "timings": timings, "fit": fit_meta,
-         "results": results}, indent=2, default=str))
-    write_report(out / "control.md", args, results, fit_meta, timings, names)
+        {"module": args.module, "budget": args.budget, "fast": args.fast, "timings": timings,
+         "fit": fit_meta, "results": results, "ablation": ablation, "nominal_pid_step": nominal,
+         "env": env, "constants": {"paper": PAPER_TRAJECTORY, "pull": PULL_DEFAULTS}},
+        indent=2, default=str))
+    write_report(out / "control.md", args, scens, results, ablation, nominal, fit_meta, timings,
+                 names, env)
     if args.copy_to is not None:
         args.copy_to.mkdir(parents=True, exist_ok=True)
         shutil.copy(out / "control.md", args.copy_to / "control.md")
@@ -138,46 +290,99 @@ def main() -> None:
     print(f"report: {out / 'control.md'}")
 
 
-def write_report(path: Path, args: Any, results: dict[str, Any], fit_meta: dict[str, Any],
-                 timings: dict[str, float], names: list[str]) -> None:
+def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dict[str, Any],
+                 ablation: dict[str, Any], nominal: dict[str, Any], fit_meta: dict[str, Any],
+                 timings: dict[str, float], names: list[str], env: dict[str, Any]) -> None:
     L: list[str] = []
+    cmd = "python benchmarks/control.py" + "".join(
+        f" {a}" for a in sys.argv[1:] if not a.startswith("--out") and not a.startswith("--copy"))
     L.append("# Table 4 on our simulator: closed-loop control (paper section 5.4)\n")
-    L.append(f"Generated by `python benchmarks/control.py` — preset `paper`, module "
-             f"`{args.module}`, surrogates fitted on a {args.budget} budget of the `calibration` "
-             f"sweep (validation R²: PINN {fit_meta['pinn'].get('r2', float('nan')):.4f}, "
+    models = (f"the PINN and NN of `{args.models}` (a `tecctl fit --model both` of the same sweep)"
+              if args.models else
+              f"the PINN and NN this run fitted on a {args.budget} budget of the `calibration` "
+              "sweep it ran")
+    L.append(f"Generated by `{cmd}` ({time.strftime('%Y-%m-%d')}, {env['cpus']} shared CPU "
+             f"cores, load average {env['load_start']:.1f} at the start and "
+             f"{env['load_end']:.1f} at the end) — preset `paper`, module `{args.module}`, "
+             f"{models} (validation R²: PINN {fit_meta['pinn'].get('r2', float('nan')):.4f}, "
              f"NN {fit_meta['nn'].get('r2', float('nan')):.4f}); 100 Hz, ±1.5 A, 2 mK sensor "
              f"noise (seed {args.seed}). Every cell below is from this run. Metrics are scored on "
              "the simulator's true T_c (the laser's temperature) and defined in the README "
              "(\"Closed-loop metrics\"). Settling is reported in the ±10 mK DWDM band and in the "
-             "2 % band (the paper does not state its band; see the README's paper-preset notes).\n")
+             "2 % band (the paper does not state its band); a settling or recovery time is given "
+             f"only when the band then holds for at least {HOLD_S:.0f} s before the next event or "
+             f"the end of the record, otherwise the cell says \"{NOT_SETTLED}\".\n")
+    if args.fast:
+        L.append("**Fast mode** (`--fast`): capped sweep, 20 training epochs, short records — "
+                 "the report's structure, not its numbers.\n")
+    L.append("The rows `pid`, `is-pid`, `nn+pid`, `pinn+pid` are the paper's algorithms "
+             "(section 3.3: the surrogate inverted by bounded bisection for the slope of the "
+             "setpoint trajectory, the paper's blend on the setpoint error, integral separation "
+             "in the PID). The rows below the rule are tecctl's additions, not in the paper. "
+             "Free constants (the paper gives no trajectory; the pull is ours), chosen by "
+             "`benchmarks/tune_hybrid.py` on modules SN1001-SN1004, never on the module here: "
+             f"trajectory of the paper's hybrids {PAPER_TRAJECTORY}; `+pull` {PULL_DEFAULTS}.\n")
+    paper_rows = [n for n in names if n in PAPER_CONTROLLERS]
+    extra_rows = [n for n in names if n not in PAPER_CONTROLLERS]
+
+    def rows_with_rule(render: Any) -> None:
+        for n in paper_rows:
+            L.append(render(n))
+        if paper_rows and extra_rows:
+            L.append("| *tecctl's additions* |" + " |" * (L[-1].count("|") - 2))
+        for n in extra_rows:
+            L.append(render(n))
+
     for scen in ("step", "tracking"):
-        L.append(f"\n## {scen.capitalize()} ({load_scenario(scen).description})\n")
-        L.append("| controller | SS err (mK) ours / paper | settling ±10 mK (s) ours | settling 2 % (s) "
-                 "ours | settling (s) paper | RMSE (mK) ours / paper | stability p-p (mK) ours / "
-                 "paper | overshoot (mK) ours |")
+        sc = scens[scen]
+        L.append(f"\n## {scen.capitalize()} ({sc.description}; record {sc.duration:.0f} s)\n")
+        L.append("| controller | SS err (mK) ours / paper | settling ±10 mK (s) ours | settling 2 % "
+                 "(s) ours | settling (s) paper | RMSE (mK) ours / paper | stability p-p (mK) "
+                 "ours / paper | overshoot (mK) ours |")
         L.append("|---|---|---|---|---|---|---|---|")
-        for n in names:
+
+        def render(n: str, scen: str = scen) -> str:
             r = results[scen][n]
             p = PAPER_T4[scen].get(n, (None,) * 4)
-            sk = "settling_s" if scen == "step" else "settling_mean_s"
-            sk2 = "settling_2pct_s"
-            L.append(f"| {n} | {f(r['ss_error_mk'], 2)} / {f(p[0])} | {f(r.get(sk))} | "
-                     f"{f(r.get(sk2))} | {f(p[1])} | {f(r['rmse_mk'])} / {f(p[2])} | "
-                     f"{f(r['stability_mk'], 2)} / {f(p[3])} | {f(r.get('overshoot_mk'))} |")
+            return (f"| {n} | {f(r['ss_error_mk'], 2)} / {f(p[0])} | {sv(r['s10'])} | "
+                    f"{sv(r['s2'])} | {f(p[1])} | {f(r['rmse_mk'])} / {f(p[2])} | "
+                    f"{f(r['stability_mk'], 2)} / {f(p[3])} | {f(r.get('overshoot_mk'))} |")
+        rows_with_rule(render)
         if scen == "tracking":
-            L.append("\nTracking settling is the mean over the four changes (each until the next "
-                     "change; n/a if any change does not settle with a 2 s hold before the next).")
+            L.append(f"\nTracking settling is the mean over the {len(sc.setpoints) - 1} changes, "
+                     f"each judged until the next change with the {HOLD_S:.0f} s hold rule.")
+        if scen == "step":
+            L.append(f"\nThe fixed PID on the **nominal** plant (the preset without module "
+                     f"spread), same record: settling ±10 mK {sv(nominal['s10'])} s, 2 % "
+                     f"{sv(nominal['s2'])} s, SS err {f(nominal['ss_error_mk'], 2)} mK (the band "
+                     f"holds {nominal['s10_hold_min']:.1f} s before the end).")
     scen = "disturbance"
-    L.append(f"\n## Disturbance ({load_scenario(scen).description})\n")
+    sc = scens[scen]
+    L.append(f"\n## Disturbance ({sc.description}; record {sc.duration:.0f} s)\n")
     L.append("| controller | peak dev (mK) ours / paper | recovery (s) ours / paper | RMSE (mK) ours / "
              "paper | stability p-p (mK) ours / paper | SS err (mK) ours |")
     L.append("|---|---|---|---|---|---|")
-    for n in names:
+
+    def render_d(n: str) -> str:
         r = results[scen][n]
         p = PAPER_T4[scen].get(n, (None,) * 4)
-        L.append(f"| {n} | {f(r.get('peak_dev_mk'))} / {f(p[0])} | {f(r.get('recovery_s'))} / "
-                 f"{f(p[1])} | {f(r['rmse_mk'], 2)} / {f(p[2])} | {f(r['stability_mk'], 2)} / "
-                 f"{f(p[3])} | {f(r['ss_error_mk'], 2)} |")
+        return (f"| {n} | {f(r.get('peak_dev_mk'))} / {f(p[0])} | {sv(r['recovery'])} / "
+                f"{f(p[1])} | {f(r['rmse_mk'], 2)} / {f(p[2])} | {f(r['stability_mk'], 2)} / "
+                f"{f(p[3])} | {f(r['ss_error_mk'], 2)} |")
+    rows_with_rule(render_d)
+
+    L.append("\n## Ablation: what each of tecctl's additions buys (PINN, this module)\n")
+    L.append("From the paper's `pinn+pid` to tecctl's `pinn+pid+pull`, one change per row "
+             "(cumulative); the last row swaps the bisection for the one-pass grid search.\n")
+    L.append("| variant | step SS err (mK) | step settling ±10 mK (s) | step settling 2 % (s) | "
+             "tracking RMSE (mK) | tracking SS err (mK) | disturbance peak (mK) | "
+             "disturbance recovery (s) |")
+    L.append("|---|---|---|---|---|---|---|---|")
+    for label, r in ablation.items():
+        st, tr, di = r["step"], r["tracking"], r["disturbance"]
+        L.append(f"| {label} | {f(st['ss_error_mk'], 2)} | {sv(st['s10'])} | {sv(st['s2'])} | "
+                 f"{f(tr['rmse_mk'])} | {f(tr['ss_error_mk'], 2)} | {f(di['peak_dev_mk'])} | "
+                 f"{sv(di['recovery'])} |")
 
     est = [n for n in names if n in ESTIMATED]
     if est:
@@ -186,30 +391,34 @@ def write_report(path: Path, args: Any, results: dict[str, Any], fit_meta: dict[
         L.append(f"Grey-box model identified by `tecctl fit` on the same budget: free-run "
                  f"validation RMSE {gb.get('validation_rmse_mk', float('nan')):.2f} mK on held-out "
                  f"runs ({100 * gb.get('fraction_used', float('nan')):.1f} % of the sweep used). "
-                 "RMSE of the Kalman estimates of the unmeasured nodes against the simulator's "
-                 "truth, over each scenario:\n")
+                 "These controllers use the `+pull` trajectory and feedback. RMSE of the Kalman "
+                 "estimates of the unmeasured nodes against the simulator's truth:\n")
         L.append("| controller | " + " | ".join(f"{s}: T_m / T_h (mK)" for s in SCENARIOS) + " |")
         L.append("|---|" + "---|" * len(SCENARIOS))
         for n in est:
             L.append(f"| {n} | " + " | ".join(
                 f"{f(results[s][n].get('tm_est_rmse_mk'), 2)} / "
                 f"{f(results[s][n].get('th_est_rmse_mk'), 2)}" for s in SCENARIOS) + " |")
-    L.append("\n## The paper's headline ratios (PINN+PID against PID)\n")
-    if "pinn+pid" in names and "pid" in names:
+    L.append("\n## The paper's headline ratios (against the fixed PID)\n")
+    L.append("| claim | paper (PINN+PID) | " + " | ".join(
+        f"ours, {h}" for h in ("pinn+pid", "pinn+pid+pull") if h in names) + " |")
+    heads = [h for h in ("pinn+pid", "pinn+pid+pull") if h in names]
+    L.append("|---|---|" + "---|" * len(heads))
+    if "pid" in names and heads:
         st, tr, di = results["step"], results["tracking"], results["disturbance"]
-        L.append("| claim | paper | ours |")
-        L.append("|---|---|---|")
-        L.append(f"| step settling | {PAPER_HEADLINES['settling']:+.0f} % | ±10 mK: "
-                 f"{pct(st['pinn+pid']['settling_s'], st['pid']['settling_s'])}; 2 %: "
-                 f"{pct(st['pinn+pid']['settling_2pct_s'], st['pid']['settling_2pct_s'])} |")
-        L.append(f"| tracking RMSE | {PAPER_HEADLINES['tracking_rmse']:+.0f} % | "
-                 f"{pct(tr['pinn+pid']['rmse_mk'], tr['pid']['rmse_mk'])} |")
-        L.append(f"| disturbance peak | {PAPER_HEADLINES['disturbance_peak']:+.0f} % | "
-                 f"{pct(di['pinn+pid']['peak_dev_mk'], di['pid']['peak_dev_mk'])} |")
+        L.append(f"| step settling | {PAPER_HEADLINES['settling']:+.0f} % | " + " | ".join(
+            f"±10 mK: {pct(st[h]['s10'], st['pid']['s10'])}; 2 %: "
+            f"{pct(st[h]['s2'], st['pid']['s2'])}" for h in heads) + " |")
+        L.append(f"| tracking RMSE | {PAPER_HEADLINES['tracking_rmse']:+.0f} % | " + " | ".join(
+            pct(tr[h]['rmse_mk'], tr['pid']['rmse_mk']) for h in heads) + " |")
+        L.append(f"| disturbance peak | {PAPER_HEADLINES['disturbance_peak']:+.0f} % | " + " | ".join(
+            pct(di[h]['peak_dev_mk'], di['pid']['peak_dev_mk']) for h in heads) + " |")
+        L.append("\nA ratio is n/a where either controller does not settle within the record.")
 
     L.append("\n## Compute per control cycle and wall time per scenario\n")
     L.append("Controller compute alone (feedforward inversion + PID, no I/O), measured in the loop; "
-             "wall time of the whole simulated scenario on `sim` (no `--realtime`).\n")
+             "wall time of the whole simulated scenario on `sim` (no `--realtime`), on the shared "
+             "machine named in the header.\n")
     L.append("| controller | " + " | ".join(f"{s}: p50 / p99 (ms) | {s}: wall (s)" for s in SCENARIOS)
              + " |")
     L.append("|---|" + "---|---|" * len(SCENARIOS))
