@@ -11,7 +11,7 @@ additions as their own rows, an ablation of what each addition buys, the headlin
 fixed PID on the nominal plant, per-cycle compute and wall times), ``results.json`` and one
 Fig. 5-7 style PNG per scenario. The hybrids' free constants were tuned on SN1001-SN1004
 (``benchmarks/tune_hybrid.py``), never on the module reported here. ``--fast``: a capped sweep,
-20 training epochs, short records and three controllers, for the test suite (the structure of
+20 training epochs, no grey-box, short records and three controllers, for the test suite (the structure of
 the report, not its numbers).
 """
 
@@ -166,15 +166,15 @@ def scenarios(fast: bool) -> dict[str, Scenario]:
 
 
 def ablation_controllers(pinn: Any) -> dict[str, Any]:
-    """From the paper's pinn+pid to tecctl's pinn+pid+pull, one addition at a time."""
+    """From the paper's pinn+pid to tecctl's pinn+pid+pull, one addition at a time: a factory,
+    or the registered name whose Table 4 run it is (reused, not rerun)."""
     def model() -> SurrogateRateModel:
         return SurrogateRateModel(pinn)
     pt, pd = PAPER_TRAJECTORY, PULL_DEFAULTS
     traj = {"tau_s": pd["tau_s"], "max_rate_ks": pd["max_rate_ks"]}
+    del pt  # the paper's row is the registered pinn+pid
     return {
-        "pinn+pid (the paper's)": lambda: HybridController(
-            model(), "a0", reference=ReferenceModel(**pt), feedback_on_trajectory=False,
-            inverter=BisectionInverter()),
+        "pinn+pid (the paper's)": "pinn+pid",
         "+ PID and blend on the trajectory error r_f − T": lambda: HybridController(
             model(), "a1", reference=ReferenceModel(**traj), inverter=BisectionInverter()),
         "+ proportional pull e_f / τ_track": lambda: HybridController(
@@ -182,8 +182,7 @@ def ablation_controllers(pinn: Any) -> dict[str, Any]:
             inverter=BisectionInverter()),
         "+ integral pull (= pinn+pid+pull, bisection)": lambda: HybridController(
             model(), "a3", reference=ReferenceModel.with_pull(), inverter=BisectionInverter()),
-        "pinn+pid+pull (grid + quadratic inversion)": lambda: HybridController(
-            model(), "a4", reference=ReferenceModel.with_pull()),
+        "pinn+pid+pull (grid + quadratic inversion)": "pinn+pid+pull",
     }
 
 
@@ -215,7 +214,7 @@ def main() -> None:
         timings["sweep_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         run([*tecctl, "fit", str(log_dir), "--budget", args.budget, "--model", "both", "--out",
-             str(models_dir), "--force", "--json", *(["--max-epochs", "20"] if args.fast else [])])
+             str(models_dir), "--force", "--json", *(["--max-epochs", "20", "--no-greybox", "--accept", "none"] if args.fast else [])])
         timings["fit_s"] = time.perf_counter() - t0
     resources = ControllerResources(
         surrogates={k: load_predictor(models_dir / k) for k in ("pinn", "nn")})
@@ -258,6 +257,10 @@ def main() -> None:
 
     ablation: dict[str, dict[str, dict[str, Any]]] = {}
     for label, make in ablation_controllers(resources.surrogates["pinn"]).items():
+        if isinstance(make, str):
+            if make in names:
+                ablation[label] = {s: results[s][make] for s in SCENARIOS}
+            continue
         ablation[label] = {}
         for scen_name in SCENARIOS:
             scen = scens[scen_name]
@@ -434,34 +437,83 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
     L.append("\nFigures: `control_step.png`, `control_tracking.png`, `control_disturbance.png` "
              "(temperature, tracking error, current, steady-state zoom, as the paper's Figs. 5-7).")
     L.append("\n## Where ours differ from the paper, and why\n")
-    L.append(DISCUSSION)
+    L.append(discussion(results, ablation, names))
     path.write_text("\n".join(L) + "\n")
 
 
-DISCUSSION = """\
-- **The feedforward controllers win by far more than the paper's 60 % on settling.** On our plant
-  the paper's fixed-gain PID has a ±10 mK settling dominated by its slow integral (Kp/Ki ≈ 19 s),
-  while the hybrid's feedforward delivers the holding current of the new operating point at once
-  and its reference model carries a small integral pull. The 2 % band tells the same story.
-- **RMSE of a setpoint step is dominated by the step itself.** Our PID saturates at +1.5 A and
-  heats the light cold node at ~9 K/s, so its RMSE over the run is mostly the unavoidable first
-  few hundred ms. The hybrid follows a shaped trajectory (τ = 0.25 s, ≤ 4 K/s), which cannot be
-  much faster, so step and tracking RMSE stay near the PID's instead of the paper's −69 %.
-- **Disturbance magnitudes.** A 1 s, ±0.4 A rectangular pulse (our documented choice; the paper
-  does not give its shape) moves our cold node by ~0.2 K under the PID, not 6.8 mK: the paper's
-  figure implies a much smaller or shorter injection. The ratios between controllers are the
-  comparable quantity. The hybrid's blend gives the PID only 20 % authority at small error, so its
-  peak deviation gains less than its recovery time.
-- **IS-PID is not better than PID here** (the paper has it 20-25 % better): with bumpless starts
-  the plain PID never winds up, so separating the integrator only delays it.
-- **Estimator-fed rows** (`ukf+ff+pid`, `ekf+ff+pid`) are not in the paper: same blend and
-  reference trajectory, but the feedforward inverts the identified three-node model at the
-  Kalman-estimated hidden state and the PID sees the filtered T_c. They trade a slightly larger
-  disturbance peak (the injected current pulse is not in the model) for the lowest noise p-p.
-- **NN+PID ≈ PINN+PID.** With lags and the full budget both surrogates reach R² > 0.999 (see
-  surrogate.md), so their feedforwards are nearly identical; the paper's NN+PID gap comes from
-  its NN's poorer fit.
-"""
+def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[str]) -> str:
+    """The differences from the paper, with every figure taken from this run."""
+    st, tr, di = results["step"], results["tracking"], results["disturbance"]
+    out: list[str] = []
+    if {"pid", "pinn+pid"} <= set(names):
+        p, h = st["pid"], st["pinn+pid"]
+        worse = h["ss_error_mk"] > p["ss_error_mk"] or \
+            di["pinn+pid"]["peak_dev_mk"] > di["pid"]["peak_dev_mk"]
+        verdict = "does not reproduce" if worse else "reproduces the direction of"
+        out.append(
+            f"- **The paper's `pinn+pid` {verdict} the paper's gain on this plant.** On "
+            f"the step its SS error is {f(h['ss_error_mk'], 2)} mK against the fixed PID's "
+            f"{f(p['ss_error_mk'], 2)} mK, 2 % settling {sv(h['s2'])} against {sv(p['s2'])} s, and "
+            f"its disturbance peak {f(di['pinn+pid']['peak_dev_mk'])} against "
+            f"{f(di['pid']['peak_dev_mk'])} mK. With the desired rate set to the trajectory's "
+            "slope only, the feedforward supplies the surrogate's holding current, and at small "
+            "error the blend gives the PID only 20 % authority (a_fb = 0.2): any bias in that "
+            "holding current is corrected by a fifth of a slow (Ki = 0.08) integrator, and a "
+            "disturbance the surrogate does not know (the injected current is in the readback but "
+            "its heat is not yet in T) meets the same 20 %. The paper's figures imply a "
+            "feedforward that is nearly exact; ours is the fitted surrogate's.")
+    if {"pid", "pinn+pid+pull"} <= set(names) and ablation:
+        rows = list(ablation.items())
+        parts = [f"{label}: step SS err {f(r['step']['ss_error_mk'], 2)} mK, disturbance peak "
+                 f"{f(r['disturbance']['peak_dev_mk'])} mK" for label, r in rows]
+        out.append(
+            "- **tecctl's additions carry the hybrid's gain** (ablation table): "
+            + "; ".join(parts) + ". Moving the PID and the blend onto the trajectory error keeps "
+            "a_ff high through the transient; the pull asks the surrogate for the rate that "
+            "closes the remaining error, and its integral removes the holding-current bias the "
+            "blend otherwise leaves. They are tecctl's, not the paper's, and named `+pull`.")
+    if "pid" in names:
+        p = st["pid"]
+        out.append(
+            f"- **Settling of the fixed PID.** Its ±10 mK settling is {sv(p['s10'])} s (band held "
+            f"{p['s10_hold_min']:.1f} s before the end of the {STEP_RECORD_S - 5:.0f} s after the "
+            "step), dominated by its slow integral (Kp/Ki ≈ 19 s); the paper's 60 s record would "
+            "not judge it. The 2 % band is the fairer comparison with the paper's 18.3 s.")
+    if "pid" in names and "pinn+pid+pull" in names:
+        out.append(
+            f"- **RMSE of a setpoint step is dominated by the step itself.** The fixed PID "
+            f"saturates at +1.5 A (step RMSE {f(st['pid']['rmse_mk'])} mK); the hybrids follow a "
+            f"shaped trajectory (τ = {PULL_DEFAULTS['tau_s']:g} s, ≤ "
+            f"{PULL_DEFAULTS['max_rate_ks']:g} K/s) that cannot be much faster "
+            f"({f(st['pinn+pid+pull']['rmse_mk'])} mK for `pinn+pid+pull`), so step and tracking "
+            "RMSE stay near the PID's instead of the paper's −69 %.")
+    if "pid" in names:
+        out.append(
+            f"- **Disturbance magnitudes.** A 1 s, ±0.4 A rectangular pulse (our documented "
+            f"choice; the paper gives no shape) moves our cold node by "
+            f"{f(di['pid']['peak_dev_mk'])} mK under the PID, not 6.8 mK: the paper's figure "
+            "implies a much smaller or shorter injection. The ratios between controllers are "
+            "the comparable quantity.")
+    if {"pid", "is-pid"} <= set(names):
+        out.append(
+            f"- **IS-PID against PID** (step SS err {f(st['is-pid']['ss_error_mk'], 2)} vs "
+            f"{f(st['pid']['ss_error_mk'], 2)} mK; the paper has IS-PID 20-25 % better): with "
+            "bumpless starts the plain PID never winds up, so separating the integrator only "
+            "delays it.")
+    if {"nn+pid", "pinn+pid"} <= set(names):
+        out.append(
+            f"- **NN+PID against PINN+PID** (step SS err {f(st['nn+pid']['ss_error_mk'], 2)} vs "
+            f"{f(st['pinn+pid']['ss_error_mk'], 2)} mK, tracking RMSE "
+            f"{f(tr['nn+pid']['rmse_mk'])} vs {f(tr['pinn+pid']['rmse_mk'])} mK). With lags and "
+            "the full budget both surrogates fit well (validation R² in the header), so their "
+            "feedforwards are close; the paper's NN+PID gap comes from its NN's poorer fit.")
+    if any(n in names for n in ESTIMATED):
+        out.append(
+            "- **Estimator-fed rows** (`ukf+ff+pid`, `ekf+ff+pid`) are not in the paper: the "
+            "`+pull` trajectory and feedback, but the feedforward inverts the identified "
+            "three-node model at the Kalman-estimated hidden state and the PID sees the "
+            "filtered T_c.")
+    return "\n".join(out) + "\n"
 
 
 if __name__ == "__main__":
