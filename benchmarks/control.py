@@ -146,16 +146,17 @@ def judged(res: LoopResult, scen: Scenario) -> dict[str, Any]:
     return out
 
 
-def sv(v: float) -> str:
+def sv(v: float, unit: str = "") -> str:
     """A settling/recovery cell under the report's rule."""
-    return NOT_SETTLED if math.isnan(v) else f"{v:.1f}"
+    return NOT_SETTLED if math.isnan(v) else f"{v:.1f}{unit}"
 
 
 def scenarios(fast: bool) -> dict[str, Scenario]:
     sc = {s: load_scenario(s) for s in SCENARIOS}
     sc["step"] = dataclasses.replace(sc["step"], duration=STEP_RECORD_S,
                                      description=sc["step"].description.replace(
-                                         "60 s", f"{STEP_RECORD_S - 5:.0f} s record"))
+                                         "60 s (the paper's Fig. 5)",
+                                         "(the paper's Fig. 5 records 60 s)"))
     if fast:
         sc["step"] = dataclasses.replace(sc["step"], duration=20.0)
         sc["tracking"] = dataclasses.replace(sc["tracking"], duration=35.0,
@@ -297,8 +298,14 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
                  ablation: dict[str, Any], nominal: dict[str, Any], fit_meta: dict[str, Any],
                  timings: dict[str, float], names: list[str], env: dict[str, Any]) -> None:
     L: list[str] = []
-    cmd = "python benchmarks/control.py" + "".join(
-        f" {a}" for a in sys.argv[1:] if not a.startswith("--out") and not a.startswith("--copy"))
+    argv, shown = sys.argv[1:], []
+    while argv:  # the command as run, less where it wrote
+        a = argv.pop(0)
+        if a in ("--out", "--copy-to"):
+            argv = argv[1:]
+        elif not a.startswith(("--out=", "--copy-to=")):
+            shown.append(a)
+    cmd = " ".join(["python benchmarks/control.py", *shown])
     L.append("# Table 4 on our simulator: closed-loop control (paper section 5.4)\n")
     models = (f"the PINN and NN of `{args.models}` (a `tecctl fit --model both` of the same sweep)"
               if args.models else
@@ -356,8 +363,8 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
                      f"each judged until the next change with the {HOLD_S:.0f} s hold rule.")
         if scen == "step":
             L.append(f"\nThe fixed PID on the **nominal** plant (the preset without module "
-                     f"spread), same record: settling ±10 mK {sv(nominal['s10'])} s, 2 % "
-                     f"{sv(nominal['s2'])} s, SS err {f(nominal['ss_error_mk'], 2)} mK (the band "
+                     f"spread), same record: settling ±10 mK {sv(nominal['s10'], ' s')}, 2 % "
+                     f"{sv(nominal['s2'], ' s')}, SS err {f(nominal['ss_error_mk'], 2)} mK (the band "
                      f"holds {nominal['s10_hold_min']:.1f} s before the end).")
     scen = "disturbance"
     sc = scens[scen]
@@ -437,11 +444,12 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
     L.append("\nFigures: `control_step.png`, `control_tracking.png`, `control_disturbance.png` "
              "(temperature, tracking error, current, steady-state zoom, as the paper's Figs. 5-7).")
     L.append("\n## Where ours differ from the paper, and why\n")
-    L.append(discussion(results, ablation, names))
+    L.append(discussion(results, ablation, names, scens["step"]))
     path.write_text("\n".join(L) + "\n")
 
 
-def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[str]) -> str:
+def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[str],
+               step: Scenario) -> str:
     """The differences from the paper, with every figure taken from this run."""
     st, tr, di = results["step"], results["tracking"], results["disturbance"]
     out: list[str] = []
@@ -453,7 +461,7 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
         out.append(
             f"- **The paper's `pinn+pid` {verdict} the paper's gain on this plant.** On "
             f"the step its SS error is {f(h['ss_error_mk'], 2)} mK against the fixed PID's "
-            f"{f(p['ss_error_mk'], 2)} mK, 2 % settling {sv(h['s2'])} against {sv(p['s2'])} s, and "
+            f"{f(p['ss_error_mk'], 2)} mK, 2 % settling {sv(h['s2'], ' s')} against {sv(p['s2'], ' s')}, and "
             f"its disturbance peak {f(di['pinn+pid']['peak_dev_mk'])} against "
             f"{f(di['pid']['peak_dev_mk'])} mK. With the desired rate set to the trajectory's "
             "slope only, the feedforward supplies the surrogate's holding current, and at small "
@@ -475,8 +483,9 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
     if "pid" in names:
         p = st["pid"]
         out.append(
-            f"- **Settling of the fixed PID.** Its ±10 mK settling is {sv(p['s10'])} s (band held "
-            f"{p['s10_hold_min']:.1f} s before the end of the {STEP_RECORD_S - 5:.0f} s after the "
+            f"- **Settling of the fixed PID.** Its ±10 mK settling is {sv(p['s10'], ' s')} (band held "
+            f"{p['s10_hold_min']:.1f} s before the end of the "
+            f"{step.duration - step.setpoints[1][0]:.0f} s after the "
             "step), dominated by its slow integral (Kp/Ki ≈ 19 s); the paper's 60 s record would "
             "not judge it. The 2 % band is the fairer comparison with the paper's 18.3 s.")
     if "pid" in names and "pinn+pid+pull" in names:
