@@ -43,6 +43,7 @@ from tecctl.control.hybrid import (
 )
 from tecctl.control.loop import LoopResult, run_closed_loop
 from tecctl.control.metrics import BAND_K
+from tecctl.control.pid import PAPER_KI, PAPER_KP
 from tecctl.control.plots import plot_runs
 from tecctl.control.registry import ControllerResources, NoiseOptions
 from tecctl.control.scenarios import Scenario, load_scenario
@@ -466,7 +467,7 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
             f"{f(di['pid']['peak_dev_mk'])} mK. With the desired rate set to the trajectory's "
             "slope only, the feedforward supplies the surrogate's holding current, and at small "
             "error the blend gives the PID only 20 % authority (a_fb = 0.2): any bias in that "
-            "holding current is corrected by a fifth of a slow (Ki = 0.08) integrator, and a "
+            f"holding current is corrected by a fifth of a slow (Ki = {PAPER_KI:g}) integrator, and a "
             "disturbance the surrogate does not know (the injected current is in the readback but "
             "its heat is not yet in T) meets the same 20 %. The paper's figures imply a "
             "feedforward that is nearly exact; ours is the fitted surrogate's.")
@@ -486,7 +487,8 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
             f"- **Settling of the fixed PID.** Its ±10 mK settling is {sv(p['s10'], ' s')} (band held "
             f"{p['s10_hold_min']:.1f} s before the end of the "
             f"{step.duration - step.setpoints[1][0]:.0f} s after the "
-            "step), dominated by its slow integral (Kp/Ki ≈ 19 s); the paper's 60 s record would "
+            "step), dominated by its slow integral (Kp/Ki ≈ "
+            f"{PAPER_KP / PAPER_KI:.0f} s); the paper's 60 s record would "
             "not judge it. The 2 % band is the fairer comparison with the paper's 18.3 s.")
     if "pid" in names and "pinn+pid+pull" in names:
         out.append(
