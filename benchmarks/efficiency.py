@@ -17,7 +17,7 @@ seeds (10) and 10, 20, 100 % with seed 0. Methods:
 
 Writes ``report.md``, ``results.json`` and ``efficiency.png`` into ``--out``; ``--copy-to DIR``
 writes ``DIR/efficiency.md`` and ``DIR/efficiency.png`` (the committed copy). ``--fast`` (for
-the test suite): a 900 s sweep, 2 seeds, 20 epochs — the report's structure, not its numbers.
+the test suite): 2 seeds, 20 epochs, 20 L-BFGS iterations — the report's structure, not its numbers.
 Every figure in the report comes from this invocation's fits (or the ``--merge`` files it names).
 """
 
@@ -241,13 +241,13 @@ def main() -> None:
     if sweep is None:
         sweep = out / "sweep"
         subprocess.run([sys.executable, "-m", "tecctl", "excite", "--profile", "calibration",
-                        "--preset", args.preset, "--out", str(sweep), "--force", "--json",
-                        *(["--duration", "900"] if args.fast else [])],
+                        "--preset", args.preset, "--out", str(sweep), "--force", "--json"],
                        check=True, stdout=subprocess.DEVNULL)
     log = load_log(sweep)
     ds = build_dataset(log, u_mode="mean")
     pool, val = train_val_split(ds.n)
     cfg = TrainConfig(max_epochs=20) if args.fast else TrainConfig()
+    aph_iters = 20 if args.fast else 200
     rows: list[dict[str, Any]] = []
     if args.merge is not None:
         seen: set[tuple[str, str, int]] = set()
@@ -266,7 +266,7 @@ def main() -> None:
             r = fit_surrogate(ds, method, budget, seed=seed, config=cfg, threads=args.threads)
             m = {"n": r.budget["n"], **r.metrics, "epochs": r.history["epochs"]}
         elif method == "aphynity":
-            m = fit_aphynity(ds, budget, seed, threads=args.threads)
+            m = fit_aphynity(ds, budget, seed, iters=aph_iters, threads=args.threads)
         elif method == "greybox":
             m = fit_greybox(log, ds, budget, seed)
         else:
@@ -374,7 +374,7 @@ def main() -> None:
                 "the same sweep); the time above is this invocation's." if args.merge else "")
       + "\n")
     if args.fast:
-        w("**Fast mode** (`--fast`): a 900 s sweep, 2 seeds, 20 epochs — the report's structure, "
+        w("**Fast mode** (`--fast`): 2 seeds, 20 epochs, 20 L-BFGS iterations — the report's structure, "
           "not its numbers.\n")
     w(f"Budgets ≤ 5 %: mean ± sample std over {args.seeds} seeds (budget draw + weights); 10, 20, "
       "100 %: seed 0. Every fit sees only its budget (z-scores, one-node calibration, "
@@ -511,7 +511,7 @@ def main() -> None:
       "its fit time is the identification's.")
     w("- **APHYNITY**: the four one-node coefficients (log-parametrised, positive) trained "
       "jointly with a 12-input 32-32 tanh correction, loss MSE + 0.01·mean(g²) + 1e-5·‖w‖², "
-      "full-batch L-BFGS (200 iterations, float64), no monitor split.")
+      f"full-batch L-BFGS ({aph_iters} iterations, float64), no monitor split.")
     w("")
     text = "\n".join(L) + "\n"
     (out / "report.md").write_text(text)
