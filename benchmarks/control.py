@@ -9,8 +9,8 @@ tracking, disturbance) against the same simulated module, and writes the whole `
 (header included: Table 4 side by side with the paper for the paper's four controllers, tecctl's
 additions as their own rows, an ablation of what each addition buys, the headline ratios, the
 fixed PID on the nominal plant, per-cycle compute and wall times), ``results.json`` and one
-Fig. 5-7 style PNG per scenario. The hybrids' free constants were tuned on SN1001-SN1004
-(``benchmarks/tune_hybrid.py``), never on the module reported here. ``--fast``: a capped sweep,
+Fig. 5-7 style PNG per scenario. The hybrids' free constants are tuned on SN1001-SN1004
+(``benchmarks/tune_hybrid.py``); the header prints where the ones in hybrid.py were chosen. ``--fast``: a capped sweep,
 20 training epochs, no grey-box, short records and three controllers, for the test suite (the structure of
 the report, not its numbers).
 """
@@ -34,6 +34,7 @@ import numpy as np
 from tecctl.control.build import build_controller
 from tecctl.control.controllers import Controller, PidController
 from tecctl.control.hybrid import (
+    CONSTANTS_CHOSEN_ON,
     PAPER_TRAJECTORY,
     PULL_DEFAULTS,
     BisectionInverter,
@@ -330,9 +331,10 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
              "(section 3.3: the surrogate inverted by bounded bisection for the slope of the "
              "setpoint trajectory, the paper's blend on the setpoint error, integral separation "
              "in the PID). The rows below the rule are tecctl's additions, not in the paper. "
-             "Free constants (the paper gives no trajectory; the pull is ours), chosen by "
-             "`benchmarks/tune_hybrid.py` on modules SN1001-SN1004, never on the module here: "
-             f"trajectory of the paper's hybrids {PAPER_TRAJECTORY}; `+pull` {PULL_DEFAULTS}.\n")
+             "Free constants (the paper gives no trajectory; the pull is ours): trajectory of the "
+             f"paper's hybrids {PAPER_TRAJECTORY}; `+pull` {PULL_DEFAULTS}; chosen on "
+             f"{CONSTANTS_CHOSEN_ON} (`benchmarks/tune_hybrid.py` tunes them on SN1001-SN1004, "
+             "modules no report evaluates).\n")
     paper_rows = [n for n in names if n in PAPER_CONTROLLERS]
     extra_rows = [n for n in names if n not in PAPER_CONTROLLERS]
 

@@ -65,7 +65,8 @@ def fit_pinn(serial: str, budget: str, out: Path) -> Path:
                     serial, "--out", str(sweep), "--force", "--json"], check=True,
                    stdout=subprocess.DEVNULL)
     subprocess.run([*tecctl, "fit", str(sweep), "--budget", budget, "--model", "pinn",
-                    "--no-greybox", "--out", str(model), "--force", "--json"], check=True,
+                    "--no-greybox", "--accept", "none", "--out", str(model), "--force", "--json"],
+                   check=True,
                    stdout=subprocess.DEVNULL)
     return model
 

@@ -55,7 +55,7 @@ def test_control_report_script(tmp_path: Path) -> None:
         assert h in text
     assert "| pinn+pid |" in text and "| pinn+pid+pull |" in text
     assert "*tecctl's additions*" in text and "nominal" in text
-    assert "SN1001-SN1004" in text  # where the constants were tuned
+    assert "SN1001-SN1004" in text and "chosen on" in text  # where the constants come from
     for s in ("step", "tracking", "disturbance"):
         assert (out / f"control_{s}.png").stat().st_size > 0
     # the fast run has the committed report's shape, less the rows it leaves out

@@ -290,8 +290,8 @@ class ReferenceModel:
     The integral pull removes the offset that the paper's blend otherwise leaves: at small error
     u = 0.8·u_ff + 0.2·u_fb, so any bias of the surrogate's holding current is only 20 % corrected
     by the PID. At rest the desired rate is 0 K/s plus the pull. The defaults are
-    :data:`PULL_DEFAULTS` (tuned by ``benchmarks/tune_hybrid.py`` on modules SN1001-SN1004, none
-    of which a report evaluates).
+    :data:`PAPER_TRAJECTORY` and :data:`PULL_DEFAULTS`; :data:`CONSTANTS_CHOSEN_ON` says where
+    they were chosen (``benchmarks/tune_hybrid.py`` tunes them on SN1001-SN1004).
     """
 
     def __init__(self, tau_s: float | None = None, max_rate_ks: float | None = None,
@@ -335,13 +335,15 @@ class ReferenceModel:
         return self.r_f, rate + pull
 
 
-#: the setpoint trajectory of the paper's hybrids (the paper gives none): chosen by
-#: ``benchmarks/tune_hybrid.py`` on SN1001-SN1004 (see benchmarks/reports/tune_hybrid.md)
+#: the setpoint trajectory of the paper's hybrids (the paper gives none)
 PAPER_TRAJECTORY: dict[str, float] = {"tau_s": 0.25, "max_rate_ks": 4.0}
-#: the trajectory and pull of ``<variant>+pid+pull`` (and the estimator-fed hybrids), chosen by
-#: ``benchmarks/tune_hybrid.py`` on SN1001-SN1004
+#: the trajectory and pull of ``<variant>+pid+pull`` (and the estimator-fed hybrids)
 PULL_DEFAULTS: dict[str, float] = {"tau_s": 0.25, "max_rate_ks": 4.0, "tau_track_s": 0.07,
                                    "tau_int_s": 2.0}
+#: where the two sets above were chosen; the reports print it. ``benchmarks/tune_hybrid.py``
+#: chooses them on SN1001-SN1004 (modules no report evaluates); until its winners are copied in
+#: here, these are the original design's values, chosen on SN0001 with the full-budget PINN.
+CONSTANTS_CHOSEN_ON = "SN0001 (the original design's grid; not yet re-tuned on SN1001-SN1004)"
 
 
 class HybridController(Controller):
