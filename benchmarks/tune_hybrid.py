@@ -38,6 +38,7 @@ from typing import Any
 
 from tecctl.control.controllers import PidController
 from tecctl.control.hybrid import (
+    CONSTANTS_CHOSEN_ON,
     PAPER_TRAJECTORY,
     PULL_DEFAULTS,
     BisectionInverter,
@@ -140,7 +141,8 @@ def main() -> None:
     result = {"modules": modules, "budget": args.budget, "fast": args.fast, "fit_s": fit_s,
               "pid": {s: {"step": r[0], "disturbance": r[1]} for s, r in refs.items()},
               "rows": rows, "best": best,
-              "in_hybrid_py": {"paper": PAPER_TRAJECTORY, "pull": PULL_DEFAULTS}}
+              "in_hybrid_py": {"paper": PAPER_TRAJECTORY, "pull": PULL_DEFAULTS},
+              "chosen_on": CONSTANTS_CHOSEN_ON}
     (out / "tune_hybrid.json").write_text(json.dumps(result, indent=2, default=str))
     write_report(out / "tune_hybrid.md", result, step, dist)
     if args.copy_to is not None:
@@ -177,6 +179,7 @@ def write_report(path: Path, result: dict[str, Any], step: Scenario, dist: Scena
         L.append(f"\nBest: {result['best'][kind]}; hybrid.py holds {held}"
                  + (" (the same)." if held == result["best"][kind] else
                     " (**differs**: copy the winner into hybrid.py)."))
+    L.append(f"\nhybrid.py says its constants were chosen on: {result['chosen_on']}.")
     L.append("\n## Fixed PID on the tuning modules (the cost's reference)\n")
     L.append("| module | step SS err (mK) | step 2 % settling (s) | disturbance peak (mK) |")
     L.append("|---|---|---|---|")
