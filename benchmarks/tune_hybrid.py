@@ -18,7 +18,7 @@ same module:
 ``tune_hybrid.md`` (every grid point's cost, the winners) and ``tune_hybrid.json``; the winners
 are then copied into hybrid.py by hand, and the report says which values hybrid.py holds, so a
 drift between the two shows. ``--models TEMPLATE`` reuses fitted PINNs (``{serial}`` in the
-path), ``--fast`` runs one module on a 5 % budget, two grid points and short records (for the
+path), ``--fast`` runs one module on a 5 % budget, 20 epochs, two grid points and short records (for the
 test suite).
 """
 
@@ -59,15 +59,15 @@ PULL_GRID = [{"tau_s": 0.25, "max_rate_ks": 4.0, "tau_track_s": a, "tau_int_s": 
              for a, b in itertools.product((0.07, 0.15, 0.3), (2.0, 4.0))]
 
 
-def fit_pinn(serial: str, budget: str, out: Path) -> Path:
+def fit_pinn(serial: str, budget: str, out: Path, fast: bool) -> Path:
     tecctl = [sys.executable, "-m", "tecctl"]
     sweep, model = out / serial / "sweep", out / serial / "pinn"
     subprocess.run([*tecctl, "excite", "--profile", "calibration", "--preset", "paper", "--module",
                     serial, "--out", str(sweep), "--force", "--json"], check=True,
                    stdout=subprocess.DEVNULL)
     subprocess.run([*tecctl, "fit", str(sweep), "--budget", budget, "--model", "pinn",
-                    "--no-greybox", "--accept", "none", "--out", str(model), "--force", "--json"],
-                   check=True,
+                    "--no-greybox", "--accept", "none", "--out", str(model), "--force", "--json",
+                    *(["--max-epochs", "20"] if fast else [])], check=True,
                    stdout=subprocess.DEVNULL)
     return model
 
@@ -110,7 +110,7 @@ def main() -> None:
     models = {}
     for serial in modules:
         path = (Path(args.models.format(serial=serial)) if args.models
-                else fit_pinn(serial, args.budget, out))
+                else fit_pinn(serial, args.budget, out, args.fast))
         models[serial] = load_predictor(path)
     fit_s = time.perf_counter() - t0
 
