@@ -217,7 +217,8 @@ def main() -> None:
         timings["sweep_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         run([*tecctl, "fit", str(log_dir), "--budget", args.budget, "--model", "both", "--out",
-             str(models_dir), "--force", "--json", *(["--max-epochs", "20", "--no-greybox", "--accept", "none"] if args.fast else [])])
+             str(models_dir), "--force", "--json", "--accept", "none",
+             *(["--max-epochs", "20", "--no-greybox"] if args.fast else [])])
         timings["fit_s"] = time.perf_counter() - t0
     resources = ControllerResources(
         surrogates={k: load_predictor(models_dir / k) for k in ("pinn", "nn")})
