@@ -58,10 +58,10 @@ def test_control_report_script(tmp_path: Path) -> None:
     assert "SN1001-SN1004" in text and "chosen on" in text  # where the constants come from
     for s in ("step", "tracking", "disturbance"):
         assert (out / f"control_{s}.png").stat().st_size > 0
-    # the fast run has the committed report's shape, less the rows it leaves out
-    committed = (REPORTS / "control.md").read_text()
-    assert [h.split("(")[0] for h in _headings(text)] == \
-        [h.split("(")[0] for h in _headings(committed) if "Hidden-node" not in h]
+    # every controller row of every table: the fast run's three controllers
+    for header in _table_headers(text)[:3]:
+        assert header.startswith("| controller |")
+    assert text.count("| pinn+pid+pull |") == 4  # step, tracking, disturbance, compute
 
 
 @pytest.mark.slow
