@@ -111,7 +111,7 @@ def check_sweep(result: Result, out: Path, samples: int) -> None:
     assert log.n_samples == samples and not log.has_truth
     # a board has no simulator truth; it logs its sink temperature and voltage where it reports
     # them (NaN where not: acceptance's physical checks then say they could not run)
-    assert list(log.data) == BASE_COLUMNS + ["t_sink_c", "v_meas_v"]
+    assert list(log.data) == [*BASE_COLUMNS, "t_sink_c", "v_meas_v"]
     assert not any(c in log.data for c in TRUTH_COLUMNS)
     assert log.meta["device"]["driver"] == log.meta["driver"]
 
