@@ -39,9 +39,15 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from tecctl.estimate.greybox import (
+from tecctl.estimate.greybox_analysis import (
     ALL_PARAMS,
     FIXED_BY_FAMILY,
+    LOG_PARAMS,
+    identifiability,
+    param_errors,
+    truth_params,
+)
+from tecctl.estimate.greybox_model import (
     LAG_PARAM,
     LIN_PARAMS,
     VERBOSE,
@@ -50,12 +56,6 @@ from tecctl.estimate.greybox import (
     Progress,
     sensor_noise_k,
     validation_verdict,
-)
-from tecctl.estimate.greybox_analysis import (
-    LOG_PARAMS,
-    identifiability,
-    param_errors,
-    truth_params,
 )
 from tecctl.estimate.segments import Batch, Segment, make_batch, select_segments
 from tecctl.log.loader import SweepLog
