@@ -11,7 +11,7 @@ keeps what it measured and ``--report-only`` rebuilds the report from the cache.
 Rows per preset and scenario: ``pid`` (paper gains), ``autotuned-pid`` (relay test + AMIGO on
 SN0001), ``mpc`` (grey-box model of SN0001), ``mpc-fixed-q`` (the same with a fixed estimator
 noise, the ablation of the adaptive filter), ``mpc-oracle`` (true parameters, bounds study only),
-``pinn+pid``, ``ukf+ff+pid``; the time-optimal bound and the noise floor. Robustness: the same
+``pinn+pid+pull`` (tecctl's hybrid; ``pinn+pid`` is the paper's), ``ukf+ff+pid``; the time-optimal bound and the noise floor. Robustness: the same
 SN0001 gains/models run on SN0002 (±10 % spread), and the step with a 1 K ambient drift.
 """
 
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from tecctl.commands.control import tune_on_driver
+from tecctl.commands.control_setup import tune_on_driver
 from tecctl.control.autotune import TuneResult
 from tecctl.control.build import build_controller
 from tecctl.control.loop import run_closed_loop
@@ -38,7 +38,7 @@ from tecctl_drivers.sim import SimDriver
 
 PRESETS = ("paper", "butterfly")
 SCENARIOS = ("step", "tracking", "disturbance")
-CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-fixed-q", "mpc-oracle", "pinn+pid",
+CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-fixed-q", "mpc-oracle", "pinn+pid+pull",
                "ukf+ff+pid")
 ROBUST = ("autotuned-pid", "mpc", "mpc-fixed-q")
 # ablation: the same MPC with the estimators' default fixed process noise (no adaptation)
@@ -404,9 +404,9 @@ def goals(preset: str, runs: dict[Any, Any], b: dict[str, Any]) -> list[Goal]:
 FIGURES = {
     "step": ("step", FIT_ON, ("pid", "autotuned-pid", "mpc", "mpc-oracle", "ukf+ff+pid"),
              (4.5, 12.0), None),
-    "tracking": ("tracking", FIT_ON, ("autotuned-pid", "mpc", "pinn+pid", "ukf+ff+pid"),
+    "tracking": ("tracking", FIT_ON, ("autotuned-pid", "mpc", "pinn+pid+pull", "ukf+ff+pid"),
                  (0.0, 155.0), None),
-    "disturbance": ("disturbance", FIT_ON, ("pid", "autotuned-pid", "mpc", "pinn+pid",
+    "disturbance": ("disturbance", FIT_ON, ("pid", "autotuned-pid", "mpc", "pinn+pid+pull",
                                             "ukf+ff+pid"), (29.5, 36.0), 300.0),
     "robust": ("step", RUN_ON, ("autotuned-pid", "mpc", "mpc-fixed-q"), (4.9, 6.5), 60.0),
 }

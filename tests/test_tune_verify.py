@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner, Result
 
 from tecctl.cli import app
-from tecctl.commands.control import tune_on_driver
+from tecctl.commands.control_setup import tune_on_driver
 from tecctl.control.autotune import autotune
 from tecctl.control.fromlog import identify_from_log
 from tecctl.control.tuning import Fopdt, TuneResult

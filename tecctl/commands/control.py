@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from tecctl.commands.common import (
     AddressOpt,
@@ -36,33 +34,8 @@ from tecctl.commands.common import (
     print_json,
     stop_reason,
 )
+from tecctl.commands.control_setup import controller_resources, estimator_json, metrics_table
 from tecctl.errors import ConfigError, LimitTrip, TecctlError
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return "n/a" if math.isnan(v) else f"{v:.2f}"
-    return str(v)
-
-
-def metrics_table(title: str, rows: dict[str, dict[str, Any]]) -> Table:
-    from tecctl.control.metrics import METRIC_COLUMNS
-
-    cols = [*METRIC_COLUMNS, ("compute_p50_ms", "Compute p50 (ms)")]
-    present = [(k, h) for k, h in cols if any(k in r for r in rows.values())]
-    t = Table(title=title)
-    t.add_column("controller")
-    # a --compare row that could not run says why instead of its metrics
-    failures = any(r.get("status", "ok") != "ok" for r in rows.values())
-    if failures:
-        t.add_column("status")
-    for _, h in present:
-        t.add_column(h, justify="right")
-    for name, r in rows.items():
-        status = [f"failed: {r.get('reason', '')}" if r.get("status", "ok") != "ok" else "ok"]
-        t.add_row(name, *(status if failures else []),
-                  *(_fmt(r.get(k, float("nan"))) for k, _ in present))
-    return t
 
 
 def control(
@@ -312,77 +285,3 @@ def _record_and_report(rows: dict[str, dict[str, Any]], results: dict[str, Any],
         if est:
             out_console.print(f"[dim]hidden-node estimation RMSE vs the true nodes (mK): "
                               f"{'; '.join(est)}[/]")
-
-
-def estimator_json(resources: Any) -> dict[str, Any]:
-    """The estimator settings of a run that used one (the ``--json`` "estimator" entry)."""
-    if resources.greybox is None:
-        return {}
-    return {"estimator": resources.noise.kwargs()}
-
-
-def controller_resources(names: list[str], model: Path | None, estimator: str | None,
-                         meas_noise_mk: float, q_dist: float | None, q_boost: float | None,
-                         gains: Path | None, simulated: bool, preset: str, module: str | None,
-                         make_driver: Any) -> Any:
-    """What the registry says ``names`` need: from the model directory, ``--gains`` (on sim
-    without it, a relay tune on the run's own driver and options) and, on sim, the oracle."""
-    from tecctl.control.registry import AUTO, GAINS, ORACLE, requirements
-    from tecctl.control.resources import load_model_resources, noise_options
-
-    needs = requirements(names, estimator)
-    res = load_model_resources(needs, model, estimator,
-                               noise_options(meas_noise_mk, q_dist, q_boost))
-    if GAINS in needs:
-        from tecctl.control.autotune import TuneResult
-
-        if gains is not None:
-            res.tuning = TuneResult.load(gains)
-        else:  # tuned (and checked) on the driver in use, simulated or not
-            if simulated:
-                err_console.print(f"[dim]autotuned-pid: no --gains; tuning on the run's driver "
-                                  f"({module or preset}) first: relay test + AMIGO, checked in "
-                                  f"closed loop[/]")
-            res.tuning = tune_on_driver(make_driver(), preset if simulated else None, module)
-    if AUTO in names:  # it runs mpc on a validated model, else a PID: whatever is at hand
-        if model is not None and res.greybox is None:
-            from tecctl.control.resources import attach_greybox
-            from tecctl.surrogate.artifact import load_greybox
-
-            try:
-                attach_greybox(res, load_greybox(model))
-            except ConfigError as exc:
-                err_console.print(f"[dim]auto: {exc}[/]", highlight=False)
-        if gains is not None and res.tuning is None:
-            from tecctl.control.autotune import TuneResult
-
-            res.tuning = TuneResult.load(gains)
-    if ORACLE in needs:
-        if not simulated:
-            raise ConfigError("mpc-oracle uses the simulator's true module parameters; sim only")
-        from tecctl.plant.params import module_params
-
-        res.oracle = module_params(preset, module)
-    return res
-
-
-def tune_on_driver(drv: Any, preset: str | None, module: str | None, method: str = "relay",
-                   rule: str = "amigo", setpoint: float = 25.0) -> Any:
-    """Autotune on ``drv``, the driver the run uses (not yet open; opened and closed here,
-    output off on every way out), then check the gains in closed loop on it, detuning until they
-    pass (:func:`~tecctl.control.verify.verify_gains`; VerificationFailed, exit 5, if none
-    does). A board is driven by the test: that is said on stderr first."""
-    from tecctl.control.autotune import autotune
-    from tecctl.control.verify import verify_gains
-
-    if not getattr(drv, "simulated", False):
-        err_console.print(f"[yellow]autotuned-pid: running the {method} test and its closed-loop "
-                          f"check on the board ({getattr(drv, 'name', type(drv).__name__)}) "
-                          f"before the run[/]")
-    with drv:
-        res = autotune(drv, method, rule, setpoint)
-        res.test["device"] = drv.describe()
-        res = verify_gains(drv, res, setpoint)
-    res.test["module"] = module
-    res.test["preset"] = preset
-    return res
