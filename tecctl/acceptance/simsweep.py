@@ -13,15 +13,15 @@ def simulated_sweep(preset: str, serial: str | None, out: str | Path, *,
                     current_limit: float = 1.5, duration: float | None = None) -> SweepLog:
     """Sweep module ``serial`` of ``preset`` (broken by ``defect``) with ``profile`` into ``out``
     (overwritten; ``duration`` caps the profile's total, s) and load it back."""
-    from tecctl.driver import Limits
+    from tecctl.driver import Limits, get_driver_class
     from tecctl.log.writer import LogWriter
     from tecctl.profiles import load_profile
     from tecctl.sweep import SENSOR_COLUMNS, run_sweep
-    from tecctl_drivers.sim import SimDriver
 
     prof = load_profile(profile, duration=duration, max_current=current_limit)
     limits = Limits(current_a=current_limit, tc_min_c=-5.0, tc_max_c=85.0)
-    drv = SimDriver(preset=preset, module=serial, seed=prof.seed, limits=limits, defect=defect)
+    sim = get_driver_class("sim")  # through the registry: the library names no driver module
+    drv = sim(preset=preset, module=serial, seed=prof.seed, limits=limits, defect=defect)
     meta = {"kind": "sweep", "module": serial, "driver": "sim", "preset": preset,
             "defect": defect, "profile": prof.name, "profile_source": prof.source,
             "profile_seed": prof.seed, "sample_period_s": prof.sample_period,
