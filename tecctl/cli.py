@@ -6,6 +6,7 @@ from __future__ import annotations
 import typer
 
 from tecctl import __version__
+from tecctl.commands import accept as _accept
 from tecctl.commands import control as _control
 from tecctl.commands import emulate as _emulate
 from tecctl.commands import excite as _excite
@@ -39,6 +40,7 @@ def _root(version: bool = typer.Option(False, "--version", callback=_version, is
 
 app.command()(_excite.excite)
 app.command()(_fit.fit)
+app.command()(_accept.accept)
 app.command()(_control.control)
 app.command()(_info.drivers)
 app.command()(_info.profiles)

@@ -191,6 +191,32 @@ def _skip(name: str, op: str, limit: Any, why: str, kind: str = "module") -> dic
             "status": "skipped", "detail": why}
 
 
+def stored_fit_summary(model_dir: str | Path) -> dict[str, Any]:
+    """The ``fit_summary`` :func:`evaluate` reads, from a model directory ``tecctl fit`` wrote
+    (one model, or ``--model both``'s pinn/ and nn/): each model's ``module`` and validation
+    ``metrics``, and the grey-box entry as a report (``ok`` only when it validated; None when
+    the fit stored none). A directory without a model is a one-line :class:`ConfigError`."""
+    import json
+
+    from tecctl.surrogate.artifact import META, find_models
+
+    models: dict[str, Any] = {}
+    greybox: dict[str, Any] | None = None
+    for variant, where in find_models(model_dir).items():
+        try:
+            meta = json.loads((where / META).read_text())
+            entry = meta.get("greybox")
+            models[variant] = {"module": meta.get("module"), "metrics": dict(meta["metrics"])}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise ConfigError(f"{where / META}: unreadable model meta ({exc})") from None
+        if greybox is None and isinstance(entry, dict) and entry.get("params"):
+            validation = entry.get("validation") or {}
+            greybox = {"ok": bool(validation.get("ok", False)), "params": entry["params"],
+                       "validation_rmse_mk": entry.get("validation_rmse_mk"),
+                       "validation": validation}
+    return {"models": models, "greybox": greybox}
+
+
 def verdict_of(checks: list[dict[str, Any]]) -> str:
     """The verdict of a list of checks (see the module docstring)."""
     failed = [c for c in checks if c["status"] == "fail"]
@@ -204,15 +230,16 @@ def verdict_of(checks: list[dict[str, Any]]) -> str:
     return "pass"
 
 
-def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str | Path,
+def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str | Path | None,
              serial: str | None, preset: str | None = "paper",
              step_plot: str | Path | None = None, *, sweep: Any = None,
              driver: Any = None) -> dict[str, Any]:
     """Evaluate ``spec`` on one module: its sweep's physical measurements (``sweep``, a
     :class:`tecctl.log.SweepLog`; None: those checks skipped), its fit (``fit_summary``'s
     ``models`` and ``greybox``) and, if the spec asks, a closed-loop run on ``driver`` (a
-    not yet open driver of the module itself) or else on the validated grey-box model's plant.
-    Returns the stored acceptance entry: spec, verdict, checks, failed and skipped (check
+    not yet open driver of the module itself) or else on the validated grey-box model's plant,
+    with the controller's models from ``model_dir`` (None: a closed loop that needs one is
+    skipped, model-unidentified). Returns the stored acceptance entry: spec, verdict, checks, failed and skipped (check
     names), the physical measurements and the closed-loop metrics."""
     checks: list[dict[str, Any]] = []
     measured: dict[str, float | None] = {}
@@ -271,12 +298,18 @@ def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str |
                    "on an unvalidated twin")
             checks.extend(_skip(f"{k}[{label}]", "<=", lim, why, kind="model")
                           for k, lim in limits)
+        elif model_dir is None:
+            checks.extend(_skip(f"{k}[{label}]", "<=", lim, "no model directory for the "
+                                "controller", kind="model") for k, lim in limits)
         else:
             try:
                 loop_metrics, plot_path = closed_loop_check(cl, model_dir, target, serial,
                                                             preset, step_plot)
             except ConfigError as exc:
-                checks.extend(_skip(f"{k}[{label}]", "<=", lim, str(exc)) for k, lim in limits)
+                # the controller could not be built (no such surrogate, no gains): the check
+                # did not run, so the module is not accepted on it
+                checks.extend(_skip(f"{k}[{label}]", "<=", lim, str(exc), kind="model")
+                              for k, lim in limits)
             else:
                 checks.extend(_check(f"{k}[{label}]", loop_metrics.get(k), "<=", lim,
                                      "never settled" if k == "settling_s" else "")
