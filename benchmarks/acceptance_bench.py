@@ -1,22 +1,25 @@
 """Does acceptance tell a healthy module from a broken one? False-reject and reject rates.
 
     python benchmarks/acceptance_bench.py [--healthy 12] [--broken 4] [--jobs 2] [--fast]
-                                          [--spec family|default] [--no-greybox]
+                                          [--spec family|default] [--no-greybox] [--work DIR]
 
 Per family (paper, butterfly, the six foreign families): healthy modules SN0001… and each defect of
 :mod:`tecctl.plant.defects` on the first ``--broken`` of them; each gets a ``calibration-small``
 sweep on sim and ``tecctl.fitting.fit_module`` at a 3 % budget with the closed-form ``arxk``
-surrogate (the checks need no PINN), the grey-box identification and the acceptance spec (the
-family's own ``profiles/acceptance/<family>.toml``, or ``default``). Writes the whole of
-``benchmarks/reports/acceptance.md``: per family the healthy modules' verdicts (false rejects:
-``reject`` on a healthy module) and per family and defect the reject rate, with the checks that
-failed. ``--fast``: two families, two healthy modules and one broken per defect, no grey-box,
-into a temporary report (for tests).
+surrogate (the checks need no PINN), the grey-box identification (unless ``--no-greybox``) and
+the acceptance spec (the family's own ``profiles/acceptance/<family>.toml``, or ``default``);
+the generic ``default`` spec's physical windows are judged on the same sweeps. Writes the whole
+of ``benchmarks/reports/acceptance.md``: per family the healthy modules' verdicts (false
+rejects: ``reject`` on a healthy module) and per family and defect the reject rate, with the
+checks that failed. ``--work DIR`` keeps the sweeps and reuses complete ones. ``--fast``: the
+paper family on ``FAST_DURATION`` s sweeps, one healthy module and one broken per defect, no
+grey-box, a 10 % budget, into a temporary report (for tests).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from collections import Counter
@@ -29,54 +32,59 @@ from tecctl.plant.foreign import FAMILIES
 
 ROOT = Path(__file__).resolve().parent.parent
 REPORT = ROOT / "benchmarks" / "reports" / "acceptance.md"
+#: --fast: the sweep capped to this many seconds of the profile (the full one is ~2400 s)
+FAST_DURATION = 600.0
 
 
 def accept_one(family: str, serial: str, defect: str | None, work: str, spec_name: str,
-               greybox: bool) -> dict[str, Any]:
-    """Sweep, fit and accept one module; its verdict and the failed checks."""
-    from tecctl.acceptance import load_spec
+               greybox: bool, duration: float | None = None, budget: str = "3%"
+               ) -> dict[str, Any]:
+    """Sweep (or reuse a complete sweep in ``work``), fit and accept one module; its verdict and
+    failed checks, and the generic ``default`` spec's physical verdict on the same sweep."""
+    from tecctl.acceptance import DEFAULT_SPEC, evaluate, load_spec
     from tecctl.acceptance.simsweep import simulated_sweep
+    from tecctl.errors import LogError
     from tecctl.fitting import FitOptions, fit_module, load_fit_inputs
+    from tecctl.log import load_log
 
     where = Path(work) / family / f"{serial}-{defect or 'healthy'}"
     row: dict[str, Any] = {"family": family, "serial": serial, "defect": defect}
     try:
-        simulated_sweep(family, serial, where / "sweep", defect=defect)
-    except Exception as exc:  # a defect the family cannot have (weak-bond on lagged-sensor)
-        return {**row, "verdict": "n/a", "failed": [], "error": str(exc).splitlines()[0]}
+        sweep = load_log(where / "sweep")
+    except LogError:
+        try:
+            sweep = simulated_sweep(family, serial, where / "sweep", defect=defect,
+                                    duration=duration)
+        except Exception as exc:  # a defect the family cannot have (weak-bond on lagged-sensor)
+            return {**row, "verdict": "n/a", "failed": [], "error": str(exc).splitlines()[0]}
     spec = load_spec(family if spec_name == "family" else spec_name)
-    opts = FitOptions(budget="3%", model="arxk", seed=0, greybox=greybox,
+    opts = FitOptions(budget=budget, model="arxk", seed=0, greybox=greybox,
                       accept=spec.to_dict())
     t0 = time.perf_counter()
     summary = fit_module(load_fit_inputs(where / "sweep", opts), where / "model", opts)
     acc = summary.acceptance or {}
+    # the generic spec's windows alone (no model: its fit checks are skipped, never passed)
+    generic = evaluate(load_spec(DEFAULT_SPEC), {}, None, serial, family, sweep=sweep)
     return {**row, "verdict": acc.get("verdict"), "failed": acc.get("failed", []),
-            "skipped": acc.get("skipped", []), "seconds": time.perf_counter() - t0}
+            "skipped": acc.get("skipped", []), "seconds": time.perf_counter() - t0,
+            "default_verdict": generic["verdict"], "default_failed": generic["failed"]}
 
 
-def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float) -> str:
+def rates(rows: list[dict[str, Any]], verdict: str, failed: str) -> list[str]:
+    """The healthy and broken tables of one spec (``verdict`` / ``failed``: the row's keys)."""
     fams = list(dict.fromkeys(r["family"] for r in rows))
-    out = ["# Acceptance: healthy against deliberately broken modules", "",
-           f"Written by `benchmarks/acceptance_bench.py` ({'--fast, ' if args.fast else ''}"
-           f"spec: {args.spec}, grey-box {'on' if args.greybox else 'off'}, "
-           f"{took / 60:.1f} min on {args.jobs} processes). Per family: `calibration-small` "
-           "sweeps on sim, a 3 % `arxk` fit with the grey-box identification, the acceptance "
-           "spec. A false reject is `reject` on a healthy module; `model-unidentified` is not a "
-           "reject (the module may be fine: no model validated).", "",
-           "## Healthy modules", "",
-           "| family | modules | pass | reject (false) | model-unidentified | unchecked | "
+    out = ["| family | modules | pass | reject (false) | model-unidentified | unchecked | "
            "failed checks (rejects) |", "|---|---|---|---|---|---|---|"]
     for fam in fams:
         h = [r for r in rows if r["family"] == fam and r["defect"] is None]
-        c = Counter(r["verdict"] for r in h)
-        fails = Counter(f for r in h if r["verdict"] == "reject" for f in r["failed"])
+        c = Counter(r[verdict] for r in h)
+        fails = Counter(f for r in h if r[verdict] == "reject" for f in r[failed])
         out.append(f"| {fam} | {len(h)} | {c['pass']} | {c['reject']} | "
                    f"{c['model-unidentified']} | {c['unchecked']} | "
                    f"{', '.join(f'{k} ×{n}' for k, n in fails.most_common()) or '—'} |")
     healthy = [r for r in rows if r["defect"] is None]
-    n_false = sum(r["verdict"] == "reject" for r in healthy)
+    n_false = sum(r[verdict] == "reject" for r in healthy)
     out += ["", f"False-reject rate: {n_false}/{len(healthy)}.", "",
-            "## Broken modules", "",
             "| family | defect | modules | rejected | rate | failed checks |",
             "|---|---|---|---|---|---|"]
     n_broken = n_rej = 0
@@ -88,15 +96,44 @@ def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float) ->
             if all(r["verdict"] == "n/a" for r in b):
                 out.append(f"| {fam} | {d} | — | — | n/a | {b[0].get('error', '')} |")
                 continue
-            rej = [r for r in b if r["verdict"] == "reject"]
+            rej = [r for r in b if r[verdict] == "reject"]
             n_broken, n_rej = n_broken + len(b), n_rej + len(rej)
-            fails = Counter(f for r in rej for f in r["failed"])
-            other = Counter(r["verdict"] for r in b if r["verdict"] != "reject")
+            fails = Counter(f for r in rej for f in r[failed])
+            other = Counter(r[verdict] for r in b if r[verdict] != "reject")
             note = "" if not other else " (not rejected: " + ", ".join(
                 f"{k} ×{n}" for k, n in other.items()) + ")"
             out.append(f"| {fam} | {d} | {len(b)} | {len(rej)} | {100 * len(rej) / len(b):.0f} % "
                        f"| {', '.join(f'{k} ×{n}' for k, n in fails.most_common())}{note} |")
     out += ["", f"Reject rate over every broken module: {n_rej}/{n_broken}.", ""]
+    return out
+
+
+def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float,
+           command: str) -> str:
+    fit = (f"a {args.budget} `arxk` fit {'with' if args.greybox else 'without'} the grey-box "
+           "identification")
+    sweeps = (f"`calibration-small` sweeps capped at {args.duration:g} s" if args.duration
+              else "full `calibration-small` sweeps")
+    out = ["# Acceptance: healthy against deliberately broken modules", "",
+           f"Written whole by `{command}` ({args.jobs} processes, {took / 60:.1f} min wall). "
+           f"Per family: {sweeps} on sim of healthy modules SN0001-SN{args.healthy:04d} and of "
+           f"each defect on SN0001-SN{args.broken:04d}, {fit}, then the acceptance spec. The "
+           "specs' windows come from golden modules SN9001-SN9010 "
+           "(`benchmarks/acceptance_spec.py`), never the modules judged here. A false reject is "
+           "`reject` on a healthy module; `model-unidentified` is not a reject (no model "
+           "validated: the module may be fine)" + ("" if args.greybox else
+                                                   "; without the grey-box identification "
+                                                   "`greybox_validated` and the closed loop "
+                                                   "cannot run, so no module can pass: "
+                                                   "what is measured is reject or not") + ".",
+           "", f"## Spec: {args.spec}" + (" (each family its own)" if args.spec == "family"
+                                          else ""), ""]
+    out += rates(rows, "verdict", "failed")
+    out += ["## Generic spec `default`, its physical windows alone", "",
+            "The same sweeps against `profiles/acceptance/default.toml` (every family's golden "
+            "window joined and widened), without a model: a module it does not reject is "
+            "`model-unidentified`.", ""]
+    out += rates(rows, "default_verdict", "default_failed")
     return "\n".join(out)
 
 
@@ -106,26 +143,34 @@ def main() -> None:
     ap.add_argument("--broken", type=int, default=4)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--spec", default="family", help="'family' (each its own) or a spec name")
+    ap.add_argument("--budget", default="3%", help="The fit's data budget.")
     ap.add_argument("--no-greybox", dest="greybox", action="store_false")
     ap.add_argument("--fast", action="store_true")
     ap.add_argument("--families", default=",".join(["paper", "butterfly", *FAMILIES]))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--work", type=Path, default=None,
+                    help="Keep the sweeps here and reuse complete ones (default: a temporary "
+                         "directory).")
     args = ap.parse_args()
+    command = " ".join(["python benchmarks/acceptance_bench.py", *sys.argv[1:]])
     families = args.families.split(",")
+    args.duration = None
     if args.fast:
-        families, args.healthy, args.broken, args.greybox = families[:2], 2, 1, False
+        families, args.healthy, args.broken, args.greybox = ["paper"], 1, 1, False
+        args.duration, args.budget = FAST_DURATION, "10%"  # 3 % of a short sweep: too few
     out = args.out or (Path(tempfile.mkdtemp()) / "acceptance.md" if args.fast else REPORT)
-    work = tempfile.mkdtemp(prefix="tecctl-accept-")
+    work = str(args.work or tempfile.mkdtemp(prefix="tecctl-accept-"))
     jobs = [(f, f"SN{k + 1:04d}", None) for f in families for k in range(args.healthy)]
     jobs += [(f, f"SN{k + 1:04d}", d) for f in families for d in DEFECTS
              for k in range(args.broken)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(accept_one, *zip(*jobs, strict=True), *[[x] * len(jobs) for x in (
-            work, args.spec, args.greybox)]))
-    text = report(rows, args, time.perf_counter() - t0)
+            work, args.spec, args.greybox, args.duration, args.budget)]))
+    text = report(rows, args, time.perf_counter() - t0, command)
     out.write_text(text)
     print(text)
+    print(f"wrote {out}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -128,3 +128,99 @@ def test_fit_accept_says_model_unidentified_with_its_exit_code(tmp_path: Path) -
     out = json.loads(r.stdout)
     assert out["acceptance"]["verdict"] == "model-unidentified"
     assert out["acceptance"]["failed"] == ["validation_r2[arxk]"]
+
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _accept_cli(*args: str) -> tuple[int, str, str]:
+    from typer.testing import CliRunner
+
+    from tecctl.cli import app
+
+    r = CliRunner().invoke(app, ["accept", *args])
+    return r.exit_code, r.stdout, r.stderr
+
+
+def test_accept_rejects_a_broken_module_from_its_sweep_alone(butterfly_sweeps: dict) -> None:
+    from tecctl.errors import EXIT_REJECTED
+
+    code, out, _ = _accept_cli(str(butterfly_sweeps["high-r"].path), "--accept", "butterfly",
+                               "--json")
+    assert code == EXIT_REJECTED
+    acc = json.loads(out)["acceptance"]
+    assert acc["verdict"] == "reject" and "tec_resistance_ohm" in acc["failed"]
+    # no --model: the fit checks cannot pass, and the closed loop never ran on a twin
+    assert "greybox_validated" in acc["skipped"] and acc["closed_loop"] is None
+
+
+def test_accept_runs_the_closed_loop_on_the_module_through_the_driver(
+        butterfly_sweeps: dict, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from tecctl.cli import app
+
+    sweep = butterfly_sweeps[None].path
+    r = CliRunner().invoke(app, ["fit", str(sweep), "--out", str(tmp_path / "m"), "--model",
+                                 "arxk", "--budget", "30%", "--no-greybox", "--accept", "none"])
+    assert r.exit_code == 0, r.output
+    spec = tmp_path / "loop.toml"  # the family's windows, the fit's R², a step on the module
+    body = load_spec("butterfly").physical
+    spec.write_text('name = "loop"\n[fit]\nmin_validation_r2 = 0.9\n[physical]\n' + "".join(
+        f"{k} = [{lo}, {hi}]\n" for k, (lo, hi) in body.items()) +
+        '[closed_loop]\ncontroller = "surrogate+pid"\nscenario = "step"\nmax_settling_s = 30\n')
+    code, out, err = _accept_cli(str(sweep), "--model", str(tmp_path / "m"), "--accept",
+                                 str(spec), "--driver", "sim", "--json")
+    assert code == 0, err
+    acc = json.loads(out)["acceptance"]
+    assert acc["verdict"] == "pass" and not acc["skipped"]
+    loop = acc["closed_loop"]
+    assert loop["run_on"] == "module" and loop["driver"] == "sim"
+    assert loop["module"] == "SN0002" and loop["controller"] == "arxk+pid"
+    assert loop["settling_s"] <= 30
+    # the same spec without --model: the controller's surrogate is missing, so not accepted
+    code, out, _ = _accept_cli(str(sweep), "--accept", str(spec), "--driver", "sim", "--json")
+    assert code == EXIT_MODEL_UNIDENTIFIED
+    assert json.loads(out)["acceptance"]["closed_loop"] is None
+
+
+def test_accept_bad_input_is_one_error_line(butterfly_sweeps: dict, tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("TECCTL_ACCEPT")  # the tests' "none": the shipped default spec
+    sweep = str(butterfly_sweeps[None].path)
+    for args, says in [((str(tmp_path / "nope"),), "no such log"),
+                       ((sweep, "--accept", "nope"), "no such file"),
+                       ((sweep, "--accept", "none"), "needs a spec"),
+                       ((sweep, "--module", "SN0003"), "sweep of module SN0002"),
+                       ((sweep, "--model", str(tmp_path)), "no tecctl model"),
+                       ((sweep, "--driver", "bogus"), "unknown driver"),
+                       ((sweep, "--defect", "high-r"), "--driver sim")]:
+        code, _, err = _accept_cli(*args)
+        lines = err.strip().splitlines()
+        assert code in (2, 3) and len(lines) == 1 and lines[0].startswith("error:"), (args, err)
+        assert says in lines[0], (args, err)
+
+
+def test_the_bench_fast_mode_writes_its_report(tmp_path: Path) -> None:
+    """``acceptance_bench.py --fast`` end to end: one paper module of each kind on a short
+    sweep. The windows are made for the full sweep, so only what a short sweep still measures
+    well is asserted: each of the issue's three defects rejected on the check that names it."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "acceptance.md"
+    r = subprocess.run([sys.executable, "benchmarks/acceptance_bench.py", "--fast", "--jobs",
+                        "1", "--out", str(out), "--work", str(tmp_path / "w")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600, env=dict(os.environ))
+    assert r.returncode == 0, r.stderr[-2000:]
+    text = out.read_text()
+    assert text.startswith("# Acceptance") and "acceptance_bench.py --fast" in text
+    family = text.split("## Generic spec")[0]
+    rows = {line.split("|")[2].strip(): line for line in family.splitlines()
+            if line.startswith("| paper |") and line.split("|")[2].strip() in DEFECTS}
+    assert set(rows) == set(DEFECTS)
+    for defect, check in [("high-r", "tec_resistance_ohm"), ("sensor-offset", "sensor_offset_k"),
+                          ("weak-sink", "sink_")]:
+        assert "| 1 | 1 | 100 % |" in rows[defect] and check in rows[defect], rows[defect]
+    assert "False-reject rate: " in family and "Reject rate over every broken module" in family
