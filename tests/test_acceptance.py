@@ -224,3 +224,23 @@ def test_the_bench_fast_mode_writes_its_report(tmp_path: Path) -> None:
                           ("weak-sink", "sink_")]:
         assert "| 1 | 1 | 100 % |" in rows[defect] and check in rows[defect], rows[defect]
     assert "False-reject rate: " in family and "Reject rate over every broken module" in family
+
+
+def test_the_shipped_default_holds_every_family_window() -> None:
+    """The generic spec is the join of every family's golden window: a healthy module of any
+    family that its own spec passes, the default passes too (benchmarks/acceptance_spec.py)."""
+    from tecctl.acceptance import builtin_specs
+    from tecctl.acceptance.physical import MEASUREMENTS
+    from tecctl.plant.foreign import FAMILIES
+
+    default = load_spec("default").physical
+    assert set(default) == set(MEASUREMENTS)
+    families = {"paper", "butterfly", *FAMILIES}
+    assert families <= set(builtin_specs())
+    for fam in families:
+        own = load_spec(fam).physical
+        assert set(own) == set(MEASUREMENTS), fam
+        for key, (lo, hi) in own.items():
+            d_lo, d_hi = default[key]
+            assert d_lo is not None and d_hi is not None and lo is not None and hi is not None
+            assert d_lo <= lo and hi <= d_hi, (fam, key)

@@ -22,6 +22,7 @@ from tecctl.commands.common import (
     TcMinOpt,
     TimeoutOpt,
     build_driver,
+    err_console,
     error_edge,
     make_limits,
     out_console,
@@ -97,7 +98,10 @@ def accept(
                 raise ConfigError(f"{model} is a model of module {', '.join(sorted(others))}, "
                                   f"{log} a sweep of {serial}")
         target = None
-        if driver is not None:
+        if driver is not None and acceptance_spec.closed_loop is None:
+            err_console.print(f"warning: spec {acceptance_spec.name} has no closed loop: "
+                              f"--driver {driver} is not used", highlight=False, markup=False)
+        elif driver is not None:
             from tecctl.driver import get_driver_class
 
             cls = get_driver_class(driver)
