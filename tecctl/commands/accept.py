@@ -98,13 +98,14 @@ def accept(
                 raise ConfigError(f"{model} is a model of module {', '.join(sorted(others))}, "
                                   f"{log} a sweep of {serial}")
         target = None
+        if driver is not None:
+            from tecctl.driver import get_driver_class
+
+            cls = get_driver_class(driver)  # an unknown one is an error, needed or not
         if driver is not None and acceptance_spec.closed_loop is None:
             err_console.print(f"warning: spec {acceptance_spec.name} has no closed loop: "
                               f"--driver {driver} is not used", highlight=False, markup=False)
         elif driver is not None:
-            from tecctl.driver import get_driver_class
-
-            cls = get_driver_class(driver)
             # on sim, by default the very module the log swept (its family, serial and defect)
             target = build_driver(
                 cls, make_limits(current_limit, tc_min, tc_max),
