@@ -51,6 +51,7 @@ def accept_one(family: str, serial: str, defect: str | None, work: str, spec_nam
     row: dict[str, Any] = {"family": family, "serial": serial, "defect": defect}
     try:
         sweep = load_log(where / "sweep")
+        row["reused"] = True
     except LogError:
         try:
             sweep = simulated_sweep(family, serial, where / "sweep", defect=defect,
@@ -67,7 +68,8 @@ def accept_one(family: str, serial: str, defect: str | None, work: str, spec_nam
     generic = evaluate(load_spec(DEFAULT_SPEC), {}, None, serial, family, sweep=sweep)
     return {**row, "verdict": acc.get("verdict"), "failed": acc.get("failed", []),
             "skipped": acc.get("skipped", []), "seconds": time.perf_counter() - t0,
-            "default_verdict": generic["verdict"], "default_failed": generic["failed"]}
+            "default_verdict": generic["verdict"], "default_failed": generic["failed"],
+            "physical": generic["physical"]}
 
 
 def rates(rows: list[dict[str, Any]], verdict: str, failed: str) -> list[str]:
@@ -108,14 +110,68 @@ def rates(rows: list[dict[str, Any]], verdict: str, failed: str) -> list[str]:
     return out
 
 
+#: the measurement each defect is meant to move (the other checks may move too)
+SIGNATURE = {"weak-sink": "sink_joule_gain_k_per_a2", "sensor-offset": "sensor_offset_k",
+             "high-r": "tec_resistance_ohm", "weak-bond": "sensor_offset_k"}
+
+
+def margins(rows: list[dict[str, Any]]) -> list[str]:
+    """Per defect and family: its signature measurement on the healthy and the broken modules,
+    against the family's window and the generic one (why a window does or does not reject)."""
+    from tecctl.acceptance import DEFAULT_SPEC, load_spec
+
+    generic = load_spec(DEFAULT_SPEC).physical
+    out = ["## The numbers: each defect's signature measurement", "",
+           "Min–max over the modules; a defect is caught on this check when its range leaves "
+           "the window (other checks may catch it too: the tables above).", "",
+           "| defect | measurement | family | healthy | broken | family window | "
+           "default window |", "|---|---|---|---|---|---|---|"]
+
+    def span(vals: list[float]) -> str:
+        return f"{min(vals):.4g} – {max(vals):.4g}" if vals else "—"
+
+    def win(w: tuple[float | None, float | None] | None) -> str:
+        if w is None:
+            return "—"
+        lo, hi = ("-inf" if w[0] is None else f"{w[0]:.4g}"), ("inf" if w[1] is None
+                                                              else f"{w[1]:.4g}")
+        return f"[{lo}, {hi}]"
+
+    for d, key in SIGNATURE.items():
+        for fam in dict.fromkeys(r["family"] for r in rows):
+            broken = _values(rows, fam, d, key)
+            if not broken:
+                continue
+            own = load_spec(fam).physical.get(key) if fam in _builtin() else None
+            out.append(f"| {d} | {key} | {fam} | {span(_values(rows, fam, None, key))} | "
+                       f"{span(broken)} | "
+                       f"{win(own)} | {win(generic.get(key))} |")
+    return [*out, ""]
+
+
+def _values(rows: list[dict[str, Any]], family: str, defect: str | None, key: str
+            ) -> list[float]:
+    return [r["physical"][key] for r in rows if r["family"] == family and r["defect"] == defect
+            and (r.get("physical") or {}).get(key) is not None]
+
+
+def _builtin() -> set[str]:
+    from tecctl.acceptance import builtin_specs
+
+    return set(builtin_specs())
+
+
 def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float,
            command: str) -> str:
     fit = (f"a {args.budget} `arxk` fit {'with' if args.greybox else 'without'} the grey-box "
            "identification")
     sweeps = (f"`calibration-small` sweeps capped at {args.duration:g} s" if args.duration
               else "full `calibration-small` sweeps")
+    reused = sum(bool(r.get("reused")) for r in rows)
     out = ["# Acceptance: healthy against deliberately broken modules", "",
-           f"Written whole by `{command}` ({args.jobs} processes, {took / 60:.1f} min wall). "
+           f"Written whole by `{command}` ({args.jobs} processes, {took / 60:.1f} min wall"
+           + (f"; {reused} of {len(rows)} sweeps reused from --work" if reused else "")
+           + "). "
            f"Per family: {sweeps} on sim of healthy modules SN0001-SN{args.healthy:04d} and of "
            f"each defect on SN0001-SN{args.broken:04d}, {fit}, then the acceptance spec. The "
            "specs' windows come from golden modules SN9001-SN9010 "
@@ -134,6 +190,7 @@ def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float,
             "window joined and widened), without a model: a module it does not reject is "
             "`model-unidentified`.", ""]
     out += rates(rows, "default_verdict", "default_failed")
+    out += margins(rows)
     return "\n".join(out)
 
 
