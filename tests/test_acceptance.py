@@ -201,7 +201,6 @@ def test_accept_bad_input_is_one_error_line(butterfly_sweeps: dict, tmp_path: Pa
         assert says in lines[0], (args, err)
 
 
-@pytest.mark.slow  # ~30 s: five sweeps and fits in a subprocess
 def test_the_bench_fast_mode_writes_its_report(tmp_path: Path) -> None:
     """``acceptance_bench.py --fast`` end to end: one paper module of each kind on a short
     sweep. The windows are made for the full sweep, so only what a short sweep still measures
