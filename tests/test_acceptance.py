@@ -171,12 +171,12 @@ def test_accept_runs_the_closed_loop_on_the_module_through_the_driver(
         '[closed_loop]\ncontroller = "surrogate+pid"\nscenario = "step"\nmax_settling_s = 30\n')
     code, out, err = _accept_cli(str(sweep), "--model", str(tmp_path / "m"), "--accept",
                                  str(spec), "--driver", "sim", "--json")
-    assert code == 0, err
     acc = json.loads(out)["acceptance"]
+    assert code == 0, (err, acc["failed"], acc["physical"], acc["closed_loop"])
     assert acc["verdict"] == "pass" and not acc["skipped"]
     loop = acc["closed_loop"]
     assert loop["run_on"] == "module" and loop["driver"] == "sim"
-    assert loop["module"] == "SN0002" and loop["controller"] == "arxk+pid"
+    assert loop["module"] == "SN0002" and loop["controller"] == "arxk+pid+pull"
     assert loop["settling_s"] <= 30
     # the same spec without --model: the controller's surrogate is missing, so not accepted
     code, out, _ = _accept_cli(str(sweep), "--accept", str(spec), "--driver", "sim", "--json")

@@ -46,7 +46,9 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, driver: Any,
         pick = next((k for k in ("pinn", *SURROGATE_VARIANTS) if k in found), None)
         if pick is None:
             raise ConfigError("surrogate+pid needs a surrogate model; the fit made none")
-        name = f"{pick}+pid"
+        # tecctl's hybrid (the pull onto the trajectory), what acceptance has always run: the
+        # paper's <variant>+pid alone does not settle on every model a short sweep gives
+        name = f"{pick}+pid+pull"
     needs = requirements([name])
     missing = {n for n in needs if n.startswith("surrogate:") and n.split(":", 1)[1] not in found}
     if missing:
