@@ -40,9 +40,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from tecctl import __version__
+from tecctl.durable import atomic_write_bytes as write_durable
 from tecctl.errors import ConfigError
 from tecctl.surrogate.features import VARIANTS, feature_names
-from tecctl.surrogate.files import safetensors_bytes, write_durable
+from tecctl.surrogate.files import safetensors_bytes
 from tecctl.surrogate.schema import (
     BASE_FEATURES,
     EFFICIENT_VARIANTS,
