@@ -173,7 +173,7 @@ def run_module(family: str, module: str, out: Path, fast: bool) -> dict[str, flo
                        for s in scens for c in names)
     ident = json.loads(ident_path.read_text()) if ident_path.is_file() else None
     if ident is None or (not loops_cached and not model_dir.is_dir() and "failure" not in ident):
-        ident = identify(family, module, work, driver, fast, cost)
+        ident = identify(family, module, work, fast, cost)
         _write(ident_path, ident)
 
     tuning = None
@@ -223,34 +223,21 @@ def run_module(family: str, module: str, out: Path, fast: bool) -> dict[str, flo
     return cost
 
 
-def identify(family: str, module: str, work: Path, driver: Callable[[int], Any], fast: bool,
+def identify(family: str, module: str, work: Path, fast: bool,
              cost: dict[str, float]) -> dict[str, Any]:
     """Sweep and fit one module: the fit's identification outcome, or the failure."""
+    from tecctl.acceptance.simsweep import simulated_sweep
     from tecctl.fitting import fit_module
-    from tecctl.log.writer import LogWriter
-    from tecctl.profiles import load_profile
-    from tecctl.sweep import run_sweep
 
     sweep_dir = work / "sweep"
     try:
         t0, c0 = time.perf_counter(), time.process_time()
-        prof = load_profile(PROFILE, duration=FAST_SWEEP_S if fast else None)
         if sweep_dir.exists():
             shutil.rmtree(sweep_dir)
-        drv = driver(prof.seed)  # the profile's seed, as `tecctl excite` seeds the sim noise
-        writer = LogWriter(sweep_dir, {
-            "kind": "sweep", "module": module, "driver": "sim", "preset": family,
-            "profile": prof.name, "profile_source": prof.source, "profile_seed": prof.seed,
-            "sample_period_s": prof.sample_period, "limits": drv.limits.__dict__},
-            with_truth=True, force=True)
-        complete = False
-        try:
-            with drv:
-                writer.meta["device"] = drv.describe()
-                run_sweep(drv, prof, writer)
-            complete = True
-        finally:
-            writer.close(complete, "completed" if complete else "failed")
+        # the sweep `tecctl excite --driver sim` writes (noise seeded by the profile, the CLI's
+        # limits), shared with the acceptance bench
+        simulated_sweep(family, module, sweep_dir, profile=PROFILE,
+                        duration=FAST_SWEEP_S if fast else None)
         cost["sweep_s"] = time.perf_counter() - t0
         cost["sweep_cpu_s"] = time.process_time() - c0
         t0, c0 = time.perf_counter(), time.process_time()
