@@ -13,11 +13,13 @@ and module (SN0001…), through the library, as the CLI would run it:
    :class:`~tecctl_drivers.sim.SimDriver` of that preset and module (the noise seeded by the
    profile, as ``tecctl excite`` does);
 2. fit: :func:`tecctl.fitting.fit_module` at ``tecctl fit``'s option defaults but a 3 % budget;
-3. tune: the relay test + AMIGO at ``tecctl tune``'s defaults on the same driver class (and
-   ``verify_gains`` where :mod:`tecctl.control.autotune` has it);
+3. tune: ``tecctl tune`` at its defaults on the same driver class, through the command's own
+   library call (:func:`tecctl.control.tunepipe.tune_verified`): relay test + AMIGO, the
+   closed-loop check detuning until it passes, then tecctl's closed-loop gain search;
 4. control: ``tecctl control``'s default controller (read from the command's option default, not
-   written here), the paper's fixed ``pid`` and ``autotuned-pid``, on ``step``, ``tracking`` and
-   ``disturbance``, scored on the true temperature of the sensed node;
+   written here), the paper's fixed ``pid``, ``autotuned-pid`` (the rule's verified gains) and
+   ``searched-pid`` (the search's: the row that shows what ``auto`` owes to the search), on
+   ``step``, ``tracking`` and ``disturbance``, scored on the true temperature of the sensed node;
 5. the settling reference of the 25 -> 27 °C step on the module's true plant under a 20 mK
    overshoot limit (:func:`tecctl.control.bounds_sim.step_reference`).
 
@@ -51,7 +53,7 @@ FAMILIES = ("paper", "butterfly", "junction-ceramic", "stray-path", "four-node",
             "strong-tdep", "heavy-mount")
 FAST_FAMILIES = ("paper", "four-node")
 SCENARIOS = ("step", "tracking", "disturbance")
-REFERENCE_CONTROLLERS = ("pid", "autotuned-pid")
+REFERENCE_CONTROLLERS = ("pid", "autotuned-pid", "searched-pid")
 PROFILE = "calibration-small"
 FAST_SWEEP_S = 1200.0  # --fast: half the profile, still enough samples for the 3 % budget
 FIT_BUDGET = "3%"
@@ -93,12 +95,17 @@ def tune_options() -> dict[str, Any]:
     from tecctl.commands.tune import tune
 
     d = {k: cli_default(tune, k) for k in ("method", "rule", "setpoint", "relay_a",
-                                            "hysteresis_mk", "preroll", "seed")}
+                                            "hysteresis_mk", "preroll", "seed", "check_step",
+                                            "check_tries", "detune", "search", "search_evals",
+                                            "current_limit")}
     # no --from-log: the command's own fallback for an unset --rule
     rule = d["rule"] or "amigo"
     return {"method": d["method"], "rule": rule, "setpoint": d["setpoint"], "seed": d["seed"],
             "test": {"preroll_s": d["preroll"], "relay_a": d["relay_a"],
-                     "hysteresis_k": 1e-3 * d["hysteresis_mk"]}}
+                     "hysteresis_k": 1e-3 * d["hysteresis_mk"]},
+            "check": {"check_step": d["check_step"], "check_tries": d["check_tries"],
+                      "detune": d["detune"], "search": d["search"],
+                      "search_evals": d["search_evals"], "limit_a": d["current_limit"]}}
 
 
 def scenarios(fast: bool) -> dict[str, Any]:
@@ -257,35 +264,24 @@ def identify(family: str, module: str, work: Path, fast: bool,
 
 
 def tune_module(family: str, module: str, driver: Callable[[int], Any]) -> dict[str, Any]:
-    """``tecctl tune`` at its defaults: the test, then (where the library has
-    ``tecctl.control.verify.verify_gains``) its closed-loop check on the same open driver, as the
-    command does; gains that fail their check are not kept (the command writes none)."""
-    import importlib
+    """``tecctl tune`` at its defaults, through the command's library call on the same open
+    driver; gains that fail their check are not kept (the command writes none)."""
+    from tecctl.control.tunepipe import tune_verified
+    from tecctl.errors import VerificationFailed
 
-    from tecctl.commands.tune import tune
-    from tecctl.control import autotune as at
-
-    try:
-        verify = importlib.import_module("tecctl.control.verify").verify_gains
-    except (ImportError, AttributeError):
-        verify = None
     opts = tune_options()
-    out: dict[str, Any] = {"verification": None}  # None: no check in the library yet
+    out: dict[str, Any] = {}
     try:
         with driver(opts["seed"]) as drv:
-            res = at.autotune(drv, opts["method"], opts["rule"], opts["setpoint"], **opts["test"])
-            if verify is not None:
-                params = inspect.signature(tune).parameters
-                check = {k: params[c].default for k, c in (
-                    ("step_k", "check_step"), ("max_tries", "check_tries"),
-                    ("detune_factor", "detune")) if c in params}
-                try:
-                    res = verify(drv, res, opts["setpoint"], **check)
-                except Exception as exc:  # VerificationFailed: the command keeps no gains
-                    out["verification"] = {"passed": False, **_failure(exc)}
-                    return out
-                ver = getattr(res, "verification", None)
-                out["verification"] = {"passed": True, "tries": len(getattr(ver, "tries", []))}
+            try:
+                res = tune_verified(drv, opts["method"], opts["rule"], opts["setpoint"],
+                                    opts["test"], **opts["check"])
+            except VerificationFailed as exc:  # the command keeps no gains
+                out["verification"] = {"passed": False, **_failure(exc)}
+                return out
+        ver = res.verification
+        out["verification"] = {"passed": True, "tries": len(ver.tries) if ver else 0}
+        out["search"] = res.test.get("search")
         res.test["module"], res.test["preset"] = module, family
     except Exception as exc:
         return {**out, **_failure(exc)}
@@ -570,6 +566,18 @@ def goals(fams: dict[str, Any], default: str) -> list[Goal]:
                      "`autotuned-pid` runs settle",
                      f"{passed}/{len(verified)} modules passed; {hit}/{n} runs settled", "100 %",
                      "yes" if passed == len(verified) and n and hit == n else "NO"))
+        searched = [t.get("search") for d in fams.values() for t in d["tune"].values()]
+        found = sum(1 for x in searched if x == "passed")
+        hit = n = 0
+        for d in fams.values():
+            st = d["controllers"].get("searched-pid", {}).get("settled_by_scenario", {})
+            for sc in SCENARIOS:
+                a, b = st.get(sc, (0, 0))
+                hit, n = hit + a, n + b
+        rows.append(("the closed-loop gain search finds gains that pass their check, and their "
+                     "`searched-pid` runs settle",
+                     f"{found}/{len(searched)} modules; {hit}/{n} runs settled", "100 %",
+                     "yes" if found == len(searched) and n and hit == n else "NO"))
     return rows
 
 
@@ -582,9 +590,12 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
          "that cache; nothing is written by hand.\n",
          f"Pipeline per module, through the library: `{PROFILE}` sweep on sim → `fit_module` at "
          f"`tecctl fit`'s defaults with a {FIT_BUDGET} budget (model `{fit_options().model}`, "
-         "grey-box identification on) → `tecctl tune` defaults (relay + AMIGO) → "
+         "grey-box identification on) → `tecctl tune` defaults (relay + AMIGO, its closed-loop "
+         "check, then tecctl's closed-loop 2-DOF gain search on the same driver) → "
          f"`tecctl control`'s default controller **`{default}`** (read from the command's "
-         f"option default), with the paper's fixed `pid` and `autotuned-pid` as references, on "
+         f"option default), with the paper's fixed `pid`, `autotuned-pid` (the rule's verified "
+         f"gains) and `searched-pid` (the search's gains: the ablation of what `auto` owes to "
+         f"the search) beside it, on "
          f"{', '.join(f'`{x}`' for x in SCENARIOS)}, scored on the true temperature of the "
          "sensed node (noise seed 0), each wrapped in the online supervisor as the command "
          "does by default." + (" **Fast mode: short scenarios and sweeps; not the "

@@ -97,20 +97,18 @@ def controller_resources(names: list[str], model: Path | None, estimator: str | 
 def tune_on_driver(drv: Any, preset: str | None, module: str | None, method: str = "relay",
                    rule: str = "amigo", setpoint: float = 25.0) -> Any:
     """Autotune on ``drv``, the driver the run uses (not yet open; opened and closed here,
-    output off on every way out), then check the gains in closed loop on it, detuning until they
-    pass (:func:`~tecctl.control.verify.verify_gains`; VerificationFailed, exit 5, if none
-    does). A board is driven by the test: that is said on stderr first."""
-    from tecctl.control.autotune import autotune
-    from tecctl.control.verify import verify_gains
+    output off on every way out): the test, the closed-loop check detuning until it passes
+    (VerificationFailed, exit 5, if none does) and the gain search, as ``tecctl tune``
+    (:func:`~tecctl.control.tunepipe.tune_verified`). A board is driven by the test: that is
+    said on stderr first."""
+    from tecctl.control.tunepipe import tune_verified
 
     if not getattr(drv, "simulated", False):
-        err_console.print(f"[yellow]autotuned-pid: running the {method} test and its closed-loop "
-                          f"check on the board ({getattr(drv, 'name', type(drv).__name__)}) "
-                          f"before the run[/]")
+        err_console.print(f"[yellow]autotuned-pid: running the {method} test, its closed-loop "
+                          f"check and the gain search on the board "
+                          f"({getattr(drv, 'name', type(drv).__name__)}) before the run[/]")
     with drv:
-        res = autotune(drv, method, rule, setpoint)
-        res.test["device"] = drv.describe()
-        res = verify_gains(drv, res, setpoint)
+        res = tune_verified(drv, method, rule, setpoint)
     res.test["module"] = module
     res.test["preset"] = preset
     return res

@@ -4,6 +4,8 @@ gains with their check (nothing is written when no try passes: exit 5)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
@@ -25,6 +27,7 @@ from tecctl.commands.common import (
     TcMinOpt,
     TimeoutOpt,
     build_driver,
+    err_console,
     error_edge,
     make_limits,
     out_console,
@@ -69,6 +72,12 @@ def tune(
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = 85.0,
     seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
+    search: Annotated[bool, typer.Option(
+        help="After the rule's gains pass, search 2-DOF PID gains in closed loop on the same "
+             "driver (tecctl's `searched-pid`, what `control -c auto` prefers over the rule's); "
+             "each trial is a 31 s setpoint pattern on a board.")] = True,
+    search_evals: Annotated[int, typer.Option(
+        help="Trials the search may run on the driver (about 31 s each on a board).")] = 150,
     force: Annotated[bool, typer.Option(help="Overwrite an existing gains file.")] = False,
     json_out: JsonOpt = False,
 ) -> None:
@@ -77,8 +86,8 @@ def tune(
     same driver, detuning until the loop settles into ±10 mK with small overshoot and no
     sustained oscillation; only gains that passed are written (else exit 5).
     `tecctl control -c autotuned-pid --gains FILE` uses them."""
-    from tecctl.control.autotune import METHODS, RULES, autotune, driver_period, tuning_from_model
-    from tecctl.control.verify import verify_gains
+    from tecctl.control.autotune import METHODS, RULES
+    from tecctl.control.tunepipe import tune_verified
     from tecctl.driver import get_driver_class
     from tecctl.errors import ConfigError
 
@@ -91,6 +100,8 @@ def tune(
         if check_tries < 1 or not 0.0 < detune < 1.0 or not check_step != 0.0:
             raise ConfigError("--check-tries must be >= 1, --detune in (0, 1) and --check-step "
                               "non-zero")
+        if search and search_evals < 2:
+            raise ConfigError("--search-evals must be >= 2 (or pass --no-search)")
         if out.exists() and not force:
             raise ConfigError(f"{out} exists; pass --force to overwrite it")
         model = stats = None
@@ -106,15 +117,11 @@ def tune(
         test_opts: dict[str, float] = {"preroll_s": preroll}
         if method == "relay":
             test_opts.update(relay_a=relay_a, hysteresis_k=1e-3 * hysteresis_mk)
-        with drv:
-            if model is not None:
-                res = tuning_from_model(model, "from-log", rule, driver_period(drv),
-                                        float(limits.current_a), {**(stats or {})})
-            else:
-                res = autotune(drv, method, rule, setpoint, **test_opts)
-            res.test["device"] = drv.describe()
-            res = verify_gains(drv, res, setpoint, step_k=check_step, max_tries=check_tries,
-                               detune_factor=detune)
+        with drv, _search_progress(search and not json_out, search_evals) as progress:
+            res = tune_verified(drv, method, rule, setpoint, test_opts, model=model,
+                                model_stats=stats, limit_a=float(limits.current_a),
+                                check_step=check_step, check_tries=check_tries, detune=detune,
+                                search=search, search_evals=search_evals, progress=progress)
         res.test["module"] = module
         out.parent.mkdir(parents=True, exist_ok=True)
         res.save(out)
@@ -137,3 +144,33 @@ def tune(
                 f"{m['settling_worst_s']:.2f} s, overshoot {m['overshoot_mk']:.1f} mK, "
                 f"p-p {m['tail_pp_mk']:.1f} mK (try {len(ver.tries)}, detune "
                 f"×{ver.passing.detune:.3g}); wrote {out}")
+            found = res.searched
+            if found is not None and found.verification is not None:
+                sm = found.verification.tries[-1].metrics
+                out_console.print(
+                    f"searched-pid ({found.test['search']['evals']} closed-loop trials): "
+                    f"Kp={found.kp:.4g}, Ki={found.ki:.4g}, Kd={found.kd:.4g}, "
+                    f"b={found.setpoint_weight:.2f}, Tr={found.prefilter_s:.3g} s; its check "
+                    f"settles in {sm['settling_worst_s']:.2f} s worst, overshoot "
+                    f"{sm['overshoot_mk']:.1f} mK")
+            elif search:
+                err_console.print("warning: the closed-loop gain search found no candidate "
+                                  "that passed its check; the file holds the rule's gains only "
+                                  "(`-c auto` runs autotuned-pid)")
+
+
+@contextmanager
+def _search_progress(show: bool, total: int) -> Iterator[Callable[[int, int, float], None] | None]:
+    """A progress bar on stderr for the search's trials (none with --json or --no-search)."""
+    if not show:
+        yield None
+        return
+    from rich.progress import Progress
+
+    with Progress(console=err_console, transient=True) as bar:
+        task = bar.add_task("closed-loop gain search", total=total)
+
+        def update(done: int, _total: int, best: float) -> None:
+            bar.update(task, completed=done, description=f"gain search (best {best:.2f})")
+
+        yield update

@@ -331,6 +331,8 @@ class AutotunedPid(Controller):
         self.pid = tuning.make_pid()
         self.b = float(tuning.setpoint_weight)
         self.ti = tuning.kp / tuning.ki if tuning.ki > 0 else math.inf
+        if tuning.prefilter_s is not None:  # a searched tuning's own prefilter time
+            self.ti = tuning.prefilter_s
         self.r_f = 0.0
 
     def reset(self, measurement: float, current: float) -> None:

@@ -83,9 +83,16 @@ def _unverified_structure(resources: ControllerResources) -> str | None:
 
 
 def choose_auto(resources: ControllerResources) -> tuple[str, str | None]:
-    """What ``auto`` runs: ``mpc`` when the identified model validated, else the verified
-    auto-tuned PID when gains are at hand, else the paper's fixed PID. Returns (controller,
-    why it fell back; None for ``mpc``)."""
+    """What ``auto`` runs, the first that holds:
+
+    1. ``mpc``, when the identified model validated, is a three-node network, and the MPC
+       passed its check on that model (:func:`~tecctl.control.twincheck.mpc_twin_check`:
+       settles, overshoot <= 10 mK);
+    2. ``searched-pid``, when the gains carry a verified closed-loop search;
+    3. ``autotuned-pid``, with verified gains;
+    4. the paper's ``pid``.
+
+    Returns (controller, why the ones before it were passed over; None for ``mpc``)."""
     if resources.greybox is None:
         why = "no identified model (--model DIR from `tecctl fit`)"
     elif not resources.greybox_validated:
@@ -93,8 +100,16 @@ def choose_auto(resources: ControllerResources) -> tuple[str, str | None]:
     elif (unverified := _unverified_structure(resources)) is not None:
         why = f"the identified model is {unverified}, on which mpc is not yet verified"
     else:
-        return "mpc", None
-    if resources.tuning is not None:
+        from tecctl.control.twincheck import mpc_twin_check
+
+        check = mpc_twin_check(resources, lambda: build_controller("mpc", resources))
+        if check["passed"]:
+            return "mpc", None
+        why = f"mpc failed its check on the identified model ({'; '.join(check['failures'])})"
+    tuning = resources.tuning
+    if tuning is not None and tuning.searched is not None and tuning.searched.verified:
+        return "searched-pid", why
+    if tuning is not None:
         return "autotuned-pid", why
     return "pid", why
 
@@ -105,5 +120,6 @@ def _build_auto(resources: ControllerResources, state: StateEstimator | None) ->
 
 
 register(ControllerSpec(AUTO, frozenset(), _build_auto,
-                        "the default: mpc on a validated model, else autotuned-pid (with gains) "
-                        "or the paper's pid, saying so"))
+                        "the default: mpc on a validated model where it passes its check on "
+                        "that model, else searched-pid / autotuned-pid (with gains) or the "
+                        "paper's pid, saying so"))

@@ -68,6 +68,7 @@ _MODULES: dict[str, str] = {
     "ukf+ff+pid": "tecctl.control.estimated",
     "ekf+ff+pid": "tecctl.control.estimated",
     "autotuned-pid": "tecctl.control.autotune",
+    "searched-pid": "tecctl.control.gainsearch",
     "mpc": "tecctl.control.mpc",
     "mpc-oracle": "tecctl.control.mpc",
     AUTO: "tecctl.control.build",
@@ -145,6 +146,8 @@ class ControllerResources:
     dt: float = 0.01
     #: ``--overshoot-mk``: the MPC's overshoot constraint (mK); None: unconstrained
     overshoot_mk: float | None = None
+    #: the MPC's check on its model (:func:`tecctl.control.twincheck.mpc_twin_check`), once run
+    mpc_check: dict[str, Any] | None = None
 
     @property
     def greybox_validated(self) -> bool:

@@ -95,6 +95,12 @@ class TuneResult:
     #: the closed-loop check on the driver (None: never checked); the gains above are the
     #: passing try's when it passed
     verification: Verification | None = None
+    #: tecctl's closed-loop gain search from these gains (``searched-pid``,
+    #: :mod:`tecctl.control.gainsearch`), verified; None: not run, or no candidate passed
+    searched: TuneResult | None = None
+    #: the setpoint prefilter's time constant (s) of the weight b; None: Ti, the exact
+    #: equivalent of setpoint weighting (a searched tuning sets its own)
+    prefilter_s: float | None = None
 
     def make_pid(self) -> PID:
         """The feedback PID (unit setpoint weight: the rule's weight b is applied by
@@ -110,6 +116,7 @@ class TuneResult:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["verification"] = None if self.verification is None else self.verification.to_dict()
+        d["searched"] = None if self.searched is None else self.searched.to_dict()
         return d
 
     @classmethod
@@ -118,11 +125,16 @@ class TuneResult:
         d["fopdt"] = Fopdt(**d["fopdt"])
         v = d.get("verification")
         d["verification"] = None if v is None else Verification.from_dict(v)
+        s = d.get("searched")
+        d["searched"] = None if s is None else cls.from_dict(s)
         return cls(**d)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps({"kind": "tecctl-autotune", **self.to_dict()}, indent=2)
-                              + "\n")
+        from tecctl.durable import atomic_write_text
+
+        # atomic: a crash mid-write leaves the old file or the new one, never half of either
+        atomic_write_text(path, json.dumps({"kind": "tecctl-autotune", **self.to_dict()},
+                                           indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path, require_verified: bool = True) -> TuneResult:
