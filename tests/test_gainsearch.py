@@ -48,9 +48,9 @@ def test_search_beats_the_rule_on_a_foreign_module_and_passes_its_check(
     assert found.test["search"]["evals"] <= 40
     check = pattern_scenario(25.0, 20.0)
     worst = {}
-    for name, tuning in (("rule", rule), ("search", found)):
-        with SimDriver(preset="four-node", module=SERIAL) as drv:
-            out = run_closed_loop(drv, AutotunedPid(tuning), check)
+    for name, ctrl in (("rule", AutotunedPid(rule)), ("search", SearchedPid(found))):
+        with SimDriver(preset="four-node", module=SERIAL, seed=7) as drv:  # other noise
+            out = run_closed_loop(drv, ctrl, check)
         assert out.tc_true is not None
         metrics, _ = score_try(out.t, out.tc_true, check, {
             "max_settling_s": 10.0, "max_overshoot_k": 0.01, "osc_window_s": 5.0})

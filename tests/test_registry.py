@@ -3,6 +3,7 @@ PlantControls a scenario requires."""
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +29,7 @@ from tecctl.control.registry import (
     spec,
 )
 from tecctl.control.scenarios import Disturbance, Scenario, load_scenario
-from tecctl.control.tuning import Fopdt, TuneResult
+from tecctl.control.tuning import Fopdt, TuneResult, Verification, VerifyTry
 from tecctl.errors import ConfigError
 from tecctl.plant.params import module_params
 from tecctl_drivers.base import Driver, Sample
@@ -54,6 +55,10 @@ class FakeSurrogate:
 
 def full_resources(**kw: Any) -> ControllerResources:
     tuning = TuneResult("relay", "amigo", 2.0, 1.0, 0.1, 1.0, 0.01, 0.3, Fopdt(5.0, 1.0, 0.05))
+    # a searched result whose check passed (what `tecctl tune` stores for searched-pid)
+    check = Verification("sim", 25.0, 2.0, 20.0, {}, [VerifyTry(3.0, 9.0, 0.1, 0.2, 1.0, {}, [])])
+    tuning.searched = dataclasses.replace(tuning, rule="2dof-search", kp=3.0, ki=9.0,
+                                          prefilter_s=0.2, verification=check)
     return ControllerResources(
         surrogates={v: FakeSurrogate(v) for v in registry.SURROGATE_VARIANTS}, greybox=P,
         tuning=tuning, oracle=P, **kw)

@@ -9,11 +9,13 @@ the only description of it that no model assumes; so the gains are searched on i
 
 The search (:func:`search_gains`):
 
-- **Parameters** θ = (ln Kp, ln Ti, ln Td, b, ln Tr): the PID of
+- **Parameters** θ = (ln Kp, ln Ti, ln Td, b, ln Tr, b', ln Tr'): the PID of
   :class:`~tecctl.control.pid.PID` (derivative on the measurement, filter Td/N, back-calculation
   Tt = √(Ti·Td)) behind the setpoint prefilter of :class:`~tecctl.control.autotune.AutotunedPid`
   with weight b and its own time constant Tr (a rule's weight uses Tr = Ti, its exact
-  equivalent; a free Tr is the second degree of freedom the search may use).
+  equivalent), scheduled on the size of the setpoint change (:class:`SearchedPid`): (b, Tr) for
+  changes up to 0.5 K, (b', Tr') from 2 K, interpolated between — a saturating change and a
+  linear one want different shaping, and one fixed prefilter trades one for the other.
 - **One trial** is a closed-loop run on the driver: from r, the setpoint changes
   r → r + 2 → r − 1 → r → r − 1 → r − 0.5 (K; changes +2, −3, +1, −1, +0.5), ``hold_s``
   each: heating and cooling steps large enough to saturate the current and small ones that
@@ -25,8 +27,9 @@ The search (:func:`search_gains`):
   ±10 mK over the four changes plus penalties (hard in effect) for overshoot past
   ``max_overshoot_k``, a tail wider than the band, a noisy current (the laser sees it) and
   sustained oscillation.
-- **Compass search** (coordinate steps, halved when no direction improves) from the rule's
-  verified gains and from a stiffer start (Kp × ``STIFF_START``), ``max_evals`` trials in all;
+- **Screen, then compass search**: the rule's verified gains, a stiffer start (Kp ×
+  ``STIFF_START``) and a seeded Sobol screen around them (``SCREEN_POINTS``), then coordinate
+  steps (halved when no direction improves) from the best two; ``max_evals`` trials in all;
   deterministic for a given driver.
 - **Verified like every tuning**: the best candidates, in order, get a long check (the same
   changes, ``check_hold_s`` each, scored by :func:`~tecctl.control.verify.score_try` on the
@@ -68,9 +71,23 @@ MAX_TAIL_CURRENT_STD_A = 0.05
 BOUNDS = np.array([[math.log(0.05), math.log(100.0)],   # Kp, A/K
                    [math.log(0.02), math.log(200.0)],   # Ti, s
                    [math.log(1e-3), math.log(2.0)],     # Td, s
-                   [0.0, 1.0],                           # b
-                   [math.log(0.01), math.log(200.0)]])   # prefilter time, s
-INITIAL_STEPS = np.array([math.log(2.0), math.log(2.0), math.log(2.0), 0.25, math.log(2.0)])
+                   [0.0, 1.0],                           # b, small changes
+                   [math.log(0.01), math.log(200.0)],    # prefilter time (s), small changes
+                   [0.0, 1.0],                           # b, large changes
+                   [math.log(0.01), math.log(200.0)]])   # prefilter time (s), large changes
+INITIAL_STEPS = np.array([math.log(2.0), math.log(2.0), math.log(2.0), 0.25, math.log(2.0),
+                          0.25, math.log(2.0)])
+#: the setpoint-change sizes (K) of the prefilter schedule: a change at or below SMALL_K stays
+#: inside the current limit on these modules (linear), one at or above LARGE_K saturates it
+SMALL_K, LARGE_K = 0.5, 2.0
+#: the screen: this many Sobol points (at most a quarter of the budget) beside the two starts,
+#: spread over these offsets
+#: from the rule's θ (log-parameters; the weights span [0, 1]), then compass runs from the best
+SCREEN_POINTS = 32
+SCREEN_SPAN = np.array([[math.log(0.3), math.log(10.0)], [math.log(0.3), math.log(3.0)],
+                        [math.log(0.3), math.log(3.0)], [0.0, 1.0], [math.log(0.3), math.log(3.0)],
+                        [0.0, 1.0], [math.log(0.3), math.log(3.0)]])
+COMPASS_STARTS = 2
 MIN_STEP = 0.04
 
 
@@ -83,22 +100,29 @@ def pattern_scenario(setpoint: float, hold_s: float, name: str = "gain-search") 
 
 
 def gains_at(base: TuneResult, theta: np.ndarray) -> TuneResult:
-    """The tuning for θ = (ln Kp, ln Ti, ln Td, b, ln Tr) (the derivative filter is Td/N, at least one
+    """The tuning for θ = (ln Kp, ln Ti, ln Td, b, ln Tr, b', ln Tr') (the derivative filter is Td/N, at least one
     period as in the rules; the tracking time √(Ti·Td))."""
     kp, ti, td = (math.exp(float(x)) for x in theta[:3])
     b = float(np.clip(theta[3], 0.0, 1.0))
     tau_d = max(td / 10.0, float(base.test.get("period_dt_s", 0.01)))
+    schedule = {"small_k": SMALL_K, "large_k": LARGE_K,
+                "b_large": float(np.clip(theta[5], 0.0, 1.0)),
+                "prefilter_large_s": math.exp(float(theta[6]))}
     return dataclasses.replace(base, method="closed-loop-search", rule="2dof-search", kp=kp,
                                ki=kp / ti, kd=kp * td, setpoint_weight=b, derivative_tau_s=tau_d,
                                tracking_time_s=math.sqrt(ti * td), verification=None,
-                               searched=None, prefilter_s=math.exp(float(theta[4])))
+                               searched=None, prefilter_s=math.exp(float(theta[4])),
+                               schedule=schedule)
 
 
 def theta_of(t: TuneResult) -> np.ndarray:
     ti = t.kp / t.ki if t.ki > 0 else 100.0
     td = max(t.kd / t.kp if t.kp > 0 else 0.0, 1e-3)
     tf = t.prefilter_s if t.prefilter_s is not None else ti
-    th = np.array([math.log(t.kp), math.log(ti), math.log(td), t.setpoint_weight, math.log(tf)])
+    sch = t.schedule or {}
+    bl, tl = sch.get("b_large", t.setpoint_weight), sch.get("prefilter_large_s", tf)
+    th = np.array([math.log(t.kp), math.log(ti), math.log(td), t.setpoint_weight, math.log(tf),
+                   bl, math.log(tl)])
     return np.clip(th, BOUNDS[:, 0], BOUNDS[:, 1])
 
 
@@ -166,7 +190,7 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
         key = tuple(np.round(theta, 6))
         if key in seen:
             return seen[key]
-        out = run_closed_loop(driver, AutotunedPid(gains_at(start, theta)), scen, dt=dt,
+        out = run_closed_loop(driver, SearchedPid(gains_at(start, theta)), scen, dt=dt,
                               preroll_s=board_preroll if not seen else 0.0)
         cost, metrics = trial_cost(out.t, smoothed(out.tc_meas), out.current, scen,
                                    max_overshoot_k)
@@ -176,18 +200,39 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
             progress(len(seen), max_evals, min(x.cost for x in seen.values()))
         return trial
 
-    stiff = theta_of(start)
+    # a seeded quasi-random screen around the rule's gains, then compass refinement from the
+    # best screened points (the objective has several local optima: one compass run from the
+    # rule's gains ends in the nearest)
+    rule = theta_of(start)
+    stiff = rule.copy()
     stiff[0] += math.log(STIFF_START)
-    stiff[3] = 0.5
-    starts = [theta_of(start), stiff]
+    stiff[3] = stiff[5] = 0.5
+    screen = [rule, stiff]
+    n_screen = min(SCREEN_POINTS, max_evals // 4)
+    if n_screen:
+        from scipy.stats import qmc
+
+        # drawn as a whole power-of-two set (Sobol's balance), used as far as the budget goes
+        unit = qmc.Sobol(d=len(rule), scramble=True, seed=0).random_base2(
+            max(1, math.ceil(math.log2(n_screen))))[:n_screen]
+        lo, hi = SCREEN_SPAN[:, 0], SCREEN_SPAN[:, 1]
+        for x in unit:
+            th = rule + lo + x * (hi - lo)
+            th[[3, 5]] = x[[3, 5]]  # the weights over their whole range
+            screen.append(th)
+    for th in screen:
+        evaluate(th)
+    starts = [t.theta for t in sorted(seen.values(), key=lambda x: x.cost)[:COMPASS_STARTS]]
     for i, th0 in enumerate(starts):
-        budget = max_evals * (i + 1) // len(starts)
+        budget = len(screen) + (max_evals - len(screen)) * (i + 1) // len(starts)
         best = evaluate(th0)
         steps = INITIAL_STEPS.copy()
         while len(seen) < budget and steps.max() > MIN_STEP:
             improved = False
             for k in range(len(steps)):
                 for sign in (1.0, -1.0):
+                    if len(seen) >= budget:
+                        break
                     theta = best.theta.copy()
                     theta[k] += sign * steps[k]
                     trial = evaluate(theta)
@@ -206,11 +251,12 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
     ver = Verification(getattr(driver, "name", type(driver).__name__), r, SEARCH_PATTERN_K[0],
                        check_hold_s, {**criteria, "pattern_k": float(len(SEARCH_PATTERN_K))})
     record = {"evals": len(seen), "hold_s": hold_s, "max_overshoot_mk": 1e3 * max_overshoot_k,
-              "pattern_k": list(SEARCH_PATTERN_K), "starts": [list(map(float, s)) for s in starts],
+              "pattern_k": list(SEARCH_PATTERN_K), "screened": len(screen),
+              "starts": [list(map(float, s)) for s in starts],
               "best_cost": ranked[0].cost, "best_metrics": ranked[0].metrics}
     for trial in ranked[:check_candidates]:
         cand = gains_at(start, trial.theta)
-        out = run_closed_loop(driver, AutotunedPid(cand), check, dt=dt)
+        out = run_closed_loop(driver, SearchedPid(cand), check, dt=dt)
         tc = out.tc_true if out.tc_true is not None else out.tc_meas
         metrics, failures = score_try(out.t, tc, check, criteria)
         ver.tries.append(VerifyTry(cand.kp, cand.ki, cand.kd, cand.tracking_time_s, 1.0,
@@ -222,9 +268,34 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
 
 
 class SearchedPid(AutotunedPid):
-    """The PID of a closed-loop gain search (:func:`search_gains`), with its prefilter."""
+    """The PID of a closed-loop gain search (:func:`search_gains`) behind its prefilter, whose
+    weight b and time constant follow the size of the last setpoint change (the tuning's
+    ``schedule``): a change that saturates the current wants a different shaping than one the
+    loop follows linearly, and one fixed prefilter trades the one for the other."""
 
     name = "searched-pid"
+
+    def __init__(self, tuning: TuneResult) -> None:
+        super().__init__(tuning)
+        self._small = (self.b, self.ti)
+        self._r_last: float | None = None
+
+    def reset(self, measurement: float, current: float) -> None:
+        super().reset(measurement, current)
+        self._r_last = None
+        self.b, self.ti = self._small
+
+    def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
+        sch = self.tuning.schedule
+        if sch is not None and self._r_last is not None and setpoint != self._r_last:
+            w = min(max((abs(setpoint - self._r_last) - sch["small_k"])
+                        / (sch["large_k"] - sch["small_k"]), 0.0), 1.0)
+            b0, t0 = self._small
+            self.b = b0 + w * (sch["b_large"] - b0)
+            self.ti = math.exp(math.log(t0) + w * (math.log(sch["prefilter_large_s"])
+                                                   - math.log(t0)))
+        self._r_last = setpoint
+        return super().update(setpoint, measurement, current, dt)
 
 
 def _build_searched(res: ControllerResources, _state: object) -> SearchedPid:

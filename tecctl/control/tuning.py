@@ -101,6 +101,11 @@ class TuneResult:
     #: the setpoint prefilter's time constant (s) of the weight b; None: Ti, the exact
     #: equivalent of setpoint weighting (a searched tuning sets its own)
     prefilter_s: float | None = None
+    #: ``searched-pid``'s setpoint-change schedule of (b, prefilter time): ``small_k``,
+    #: ``large_k`` (K, the change sizes between which it interpolates), ``b_large``,
+    #: ``prefilter_large_s`` (at and above ``large_k``; ``setpoint_weight`` and
+    #: ``prefilter_s`` hold at and below ``small_k``); None: no schedule
+    schedule: dict[str, float] | None = None
 
     def make_pid(self) -> PID:
         """The feedback PID (unit setpoint weight: the rule's weight b is applied by
