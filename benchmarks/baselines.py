@@ -1,11 +1,12 @@
 """Honest baselines (issue 8): autotuned PID, MPC and the physical bounds, on both presets.
 
+    python benchmarks/baselines.py --out reports/baselines      # sweeps and fits SN0001 itself
     python benchmarks/baselines.py --models-paper DIR --models-butterfly DIR --out reports/baselines
     python benchmarks/baselines.py --report-only --out reports/baselines   # rebuild the markdown
 
-Each ``--models-*`` directory is a ``tecctl fit --model both`` output fitted on module SN0001 of
-that preset (paper: ``calibration`` profile; butterfly: ``calibration-small``), with its grey-box
-entry. Every run is cached in ``OUT/runs/*.json`` as it finishes, so an interrupted benchmark
+Each ``--models-*`` directory is a ``tecctl fit --budget 20% --model both`` output fitted on module
+SN0001 of that preset (paper: ``calibration`` profile; butterfly: ``calibration-small``), with its
+grey-box entry; without one the script sweeps and fits it itself (``OUT/models/``). Every run is cached in ``OUT/runs/*.json`` as it finishes, so an interrupted benchmark
 keeps what it measured and ``--report-only`` rebuilds the report from the cache.
 
 Rows per preset and scenario: ``pid`` (paper gains), ``autotuned-pid`` (relay test + AMIGO on
@@ -18,6 +19,8 @@ SN0001 gains/models run on SN0002 (±10 % spread), and the step with a 1 K ambie
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import itertools
 import json
 import math
@@ -29,7 +32,7 @@ import numpy as np
 
 from tecctl.commands.control_setup import tune_on_driver
 from tecctl.control.autotune import TuneResult
-from tecctl.control.build import build_controller
+from tecctl.control.build import build_controller, choose_auto
 from tecctl.control.loop import run_closed_loop
 from tecctl.control.registry import ControllerResources, NoiseOptions
 from tecctl.control.scenarios import Disturbance, Scenario, load_scenario
@@ -38,9 +41,9 @@ from tecctl_drivers.sim import SimDriver
 
 PRESETS = ("paper", "butterfly")
 SCENARIOS = ("step", "tracking", "disturbance")
-CONTROLLERS = ("pid", "autotuned-pid", "mpc", "mpc-fixed-q", "mpc-oracle", "pinn+pid+pull",
-               "ukf+ff+pid")
-ROBUST = ("autotuned-pid", "mpc", "mpc-fixed-q")
+CONTROLLERS = ("pid", "autotuned-pid", "searched-pid", "mpc", "mpc-fixed-q", "mpc-oracle",
+               "pinn+pid+pull", "ukf+ff+pid", "auto")
+ROBUST = ("autotuned-pid", "searched-pid", "mpc", "mpc-fixed-q", "auto")
 # ablation: the same MPC with the estimators' default fixed process noise (no adaptation)
 FIXED_Q = NoiseOptions(q_dist_w=3e-3, q_boost=1.0)
 BEST = "mpc"
@@ -65,7 +68,8 @@ def run_all(args: argparse.Namespace) -> None:
     runs = args.out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     for preset in args.presets.split(","):
-        mdir = Path(getattr(args, f"models_{preset}"))
+        given = getattr(args, f"models_{preset}")
+        mdir = Path(given) if given else fit_models(preset, args.out / "models")
         tune_path = args.out / f"gains_{preset}_{FIT_ON}.json"
         if tune_path.is_file():
             tuning = TuneResult.load(tune_path)
@@ -73,8 +77,17 @@ def run_all(args: argparse.Namespace) -> None:
             tuning = tune_on_driver(SimDriver(preset=preset, module=FIT_ON, seed=0), preset,
                                     FIT_ON)
             tuning.save(tune_path)
+        found = load_greybox(mdir)
+        # the model-based rows plan with the identified parameters as given (the study of
+        # issue 8); `auto` gets the fit's validation verdict with them and decides on it, as
+        # `tecctl control --model` does
         resources = ControllerResources(surrogates={"pinn": load_predictor(mdir / "pinn")},
-                                        greybox=load_greybox(mdir).params, tuning=tuning)
+                                        greybox=found.params, tuning=tuning)
+        auto_resources = dataclasses.replace(resources,
+                                             greybox_validation=dict(found.validation))
+        choice = choose_auto(auto_resources)
+        (args.out / f"auto_{preset}.json").write_text(json.dumps(
+            {"controller_used": choice[0], "fallback_reason": choice[1]}, indent=1))
         jobs: list[tuple[str, str, Scenario]] = []
         for sc in SCENARIOS:
             jobs += [(c, FIT_ON, load_scenario(sc)) for c in CONTROLLERS]
@@ -92,6 +105,9 @@ def run_all(args: argparse.Namespace) -> None:
                 ctrl = build_controller("mpc", resources)
                 ctrl.name = name
                 resources.noise = NoiseOptions()
+            elif name == "auto":
+                auto_resources.oracle = resources.oracle
+                ctrl = build_controller(name, auto_resources)
             else:
                 ctrl = build_controller(name, resources)
             t0 = time.perf_counter()
@@ -108,6 +124,34 @@ def run_all(args: argparse.Namespace) -> None:
         bpath = runs / f"{preset}__bounds.json"
         have = json.loads(bpath.read_text()) if bpath.is_file() else {}
         bpath.write_text(json.dumps(compute_bounds(preset, have), indent=1))
+
+
+SWEEP_PROFILE = {"paper": "calibration", "butterfly": "calibration-small"}
+
+
+def fit_models(preset: str, work: Path) -> Path:
+    """What ``tecctl excite`` + ``tecctl fit --budget 20% --model both`` make for module FIT_ON
+    of ``preset`` (the profile of :data:`SWEEP_PROFILE`), through the library; reused when a
+    complete fit is already under ``work``."""
+    from tecctl.acceptance.simsweep import simulated_sweep
+    from tecctl.commands.fit import fit
+    from tecctl.errors import ConfigError
+    from tecctl.fitting import FitOptions, fit_module
+    from tecctl.surrogate.artifact import load_greybox
+
+    out = work / preset
+    try:
+        load_greybox(out)
+        if (out / "nn").is_dir():
+            return out
+    except ConfigError:
+        pass
+    sweep = work / f"sweep_{preset}"
+    simulated_sweep(preset, FIT_ON, sweep, profile=SWEEP_PROFILE[preset])
+    default = inspect.signature(fit).parameters
+    fit_module(sweep, out, FitOptions(budget="20%", model="both", seed=default["seed"].default,
+                                      max_epochs=default["max_epochs"].default))
+    return out
 
 
 def compute_bounds(preset: str, have: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -190,17 +234,24 @@ def write_report(out: Path) -> None:
     runs = load_runs(out)
     bounds = {p: json.loads((out / "runs" / f"{p}__bounds.json").read_text())
               for p in PRESETS if (out / "runs" / f"{p}__bounds.json").is_file()}
+    autos = {p: json.loads((out / f"auto_{p}.json").read_text())
+             for p in PRESETS if (out / f"auto_{p}.json").is_file()}
     L = ["# Honest baselines: autotuned PID, MPC and the physical bounds (issue 8)\n",
          "Generated by `python benchmarks/baselines.py`. Plant: the simulator, 100 Hz, ±1.5 A, "
          "2 mK sensor noise (seed 0); metrics on the true T_c, as in `control.md`. Models and "
          f"gains are fitted/tuned on module {FIT_ON} (surrogates and grey-box: `tecctl fit "
          "--budget 20% --model both`, paper on the `calibration` sweep, butterfly on "
          "`calibration-small`; autotune: relay test + AMIGO, `tecctl tune`). `mpc-oracle` uses "
-         "the true module parameters and is for the bounds study only. tecctl's best controller "
-         f"by the evidence below: **`{BEST}`** (EKF state with innovation-adaptive process "
+         "the true module parameters and is for the bounds study only. The issue-8 goals "
+         f"below are scored for **`{BEST}`** (EKF state with innovation-adaptive process "
          "noise, the board's current offset planned around, linearised move-blocked QP); "
          "`mpc-fixed-q` is the same MPC with the estimators' default fixed noise (3e-3 W/√s), "
-         "the ablation of the adaptive filter.\n"]
+         "the ablation of the adaptive filter. `searched-pid` is tecctl's closed-loop 2-DOF gain "
+         "search (`tecctl tune`'s default, on the same driver); `auto` is `tecctl control`'s "
+         "default with the fit's validation verdict: " + "; ".join(
+             f"on `{p}` it ran **`{a['controller_used']}`**"
+             + (f" ({a['fallback_reason']})" if a.get("fallback_reason") else "")
+             for p, a in autos.items()) + ".\n"]
     summary: dict[str, list[Goal]] = {}
     for preset in PRESETS:
         L.append(f"\n## Preset `{preset}`\n")

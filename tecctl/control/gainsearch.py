@@ -38,7 +38,7 @@ The search (:func:`search_gains`):
   not an error: the rule's gains stay (``tecctl tune`` says so).
 
 Board time: one trial is ``1 + 5·hold_s`` s (31 s at the default), so the default budget is
-about an hour on a board, once per module; ``--search-evals`` bounds it.
+about 75 minutes on a board, once per module; ``--search-evals`` bounds it.
 """
 
 from __future__ import annotations
