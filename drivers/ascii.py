@@ -108,8 +108,8 @@ class AsciiDriver(SerialLink, Driver):
     def __init__(self, *, port: str | None = None, baud: int | None = None,
                  timeout: float = 0.25, retries: int = 2,
                  table: str | Path | dict[str, Any] = "arroyo", limits: Limits | None = None,
-                 clock: Clock | None = None) -> None:
-        super().__init__(limits=limits, timeout=timeout, clock=clock)
+                 clock: Clock | None = None, polarity: str = "normal") -> None:
+        super().__init__(limits=limits, timeout=timeout, clock=clock, polarity=polarity)
         if not port:
             raise DriverNotAvailable("the ascii driver needs --port (a device or a pyserial URL)")
         if retries < 0:

@@ -75,8 +75,8 @@ class CanDriver(Driver):
     def __init__(self, *, interface: str | None = None, channel: str | None = None,
                  address: int = 1, timeout: float = 0.2, bitrate: int | None = None,
                  dbc: str | Path | None = None, limits: Limits | None = None,
-                 clock: Clock | None = None) -> None:
-        super().__init__(limits=limits, timeout=timeout, clock=clock)
+                 clock: Clock | None = None, polarity: str = "normal") -> None:
+        super().__init__(limits=limits, timeout=timeout, clock=clock, polarity=polarity)
         if not 1 <= address <= 127:
             raise ValueError(f"CAN node id must be 1-127, got {address}")
         self.interface = interface

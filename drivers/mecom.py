@@ -212,8 +212,8 @@ class MeComDriver(SerialLink, Driver):
     def __init__(self, *, port: str | None = None, address: int = 0, baud: int = 57600,
                  timeout: float = 0.25, retries: int = 2, instance: int = 1,
                  sequence_start: int | None = None, limits: Limits | None = None,
-                 clock: Clock | None = None) -> None:
-        super().__init__(limits=limits, timeout=timeout, clock=clock)
+                 clock: Clock | None = None, polarity: str = "normal") -> None:
+        super().__init__(limits=limits, timeout=timeout, clock=clock, polarity=polarity)
         if not port:
             raise DriverNotAvailable("the mecom driver needs --port (a device or a pyserial URL)")
         if not 0 <= address <= 254:

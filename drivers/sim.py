@@ -37,10 +37,11 @@ class SimDriver(Driver):
     def __init__(self, *, preset: str | PlantParams = "paper", module: str | None = None,
                  seed: int = 0, realtime: bool = False, dt: float = 0.01, spread: float = 0.10,
                  noise_k: float | None = None, limits: Limits | None = None, timeout: float = 1.0,
-                 clock: Clock | None = None, defect: str | None = None) -> None:
+                 clock: Clock | None = None, polarity: str = "normal",
+                 defect: str | None = None) -> None:
         if clock is None:
             clock = MonotonicClock() if realtime else VirtualClock()
-        super().__init__(limits=limits, timeout=timeout, clock=clock)
+        super().__init__(limits=limits, timeout=timeout, clock=clock, polarity=polarity)
         self.sim = build_module(preset, module, spread=spread, dt=dt, noise_k=noise_k, seed=seed,
                                 t0=self.clock.now(), defect=defect)
         self.defect = defect
@@ -95,6 +96,7 @@ class SimDriver(Driver):
                 self._command = 0.0
             except ValueError:  # no current within the bracket holds it
                 self.sim.reset(initial_tc)
+            self.restart_watch()  # the module jumped to its new start on purpose
         self.sim.resync(self.clock.now())
 
     def settle_at(self, tc: float) -> float:
@@ -104,7 +106,8 @@ class SimDriver(Driver):
         i_hold = self.sim.settle_at(tc)
         self._command = i_hold
         self.sim.resync(self.clock.now())
-        return i_hold
+        self.restart_watch()
+        return self._sign * i_hold  # in tecctl's sign, as the driver's edge speaks
 
     def set_heat_load(self, watts: float) -> None:
         """Change the laser heat load (a bias-current step); a simulator-only disturbance."""

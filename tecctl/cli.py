@@ -7,6 +7,7 @@ import typer
 
 from tecctl import __version__
 from tecctl.commands import accept as _accept
+from tecctl.commands import check as _check
 from tecctl.commands import control as _control
 from tecctl.commands import emulate as _emulate
 from tecctl.commands import excite as _excite
@@ -46,6 +47,7 @@ app.command()(_info.drivers)
 app.command()(_info.profiles)
 app.command()(_emulate.emulate)
 app.command()(_tune.tune)
+app.command()(_check.check)
 app.add_typer(_modules.app)
 app.command()(_report.report)
 

@@ -23,15 +23,25 @@ import importlib
 import logging
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib.metadata import entry_points
 from types import TracebackType
 from typing import Any, ClassVar
 
 from tecctl.clock import Clock, MonotonicClock
 from tecctl.errors import DriverError, DriverNotAvailable, LimitTrip
+from tecctl.safety import RunawayGuard, RunawayLimits
 
 log = logging.getLogger(__name__)
+
+#: the upper edge of the default Tc window (°C): a DFB laser is rated to about 75 °C case
+#: temperature (``--tc-max`` overrides it)
+DEFAULT_TC_MAX_C = 75.0
+DEFAULT_TC_MIN_C = -5.0
+#: ``--polarity``: how the module's leads are wired. ``reversed``: a positive board current
+#: cools the cold side, so the driver flips the sign of every command and every current
+#: readback at its edge (controllers, logs and limits keep tecctl's convention: + heats)
+POLARITIES = ("normal", "reversed")
 
 
 @dataclass(frozen=True)
@@ -40,12 +50,13 @@ class Limits:
 
     ``current_a`` clamps every command (and is written to boards that have a hardware limit);
     a cold-side reading outside ``[tc_min_c, tc_max_c]`` trips the run. The Tc window protects the
-    laser: a DFB is rated to roughly 0-75 °C case temperature.
+    laser: a DFB is rated to roughly 0-75 °C case temperature, so the default upper edge is
+    75 °C. Beside the window every driver runs the runaway watch (:mod:`tecctl.safety`).
     """
 
     current_a: float = 1.5
-    tc_min_c: float = -5.0
-    tc_max_c: float = 85.0
+    tc_min_c: float = DEFAULT_TC_MIN_C
+    tc_max_c: float = DEFAULT_TC_MAX_C
 
     def __post_init__(self) -> None:
         if not (self.current_a > 0 and math.isfinite(self.current_a)):
@@ -78,6 +89,11 @@ class Driver(ABC):
     :param timeout: seconds every read may take before :class:`DriverTimeout`.
     :param clock: the clock the caller's loop runs on; real boards use the monotonic clock, the
         simulator a virtual one unless asked to run in real time.
+    :param polarity: ``normal`` or ``reversed`` (:data:`POLARITIES`): with reversed leads every
+        command and current readback is sign-flipped here, at the driver's edge.
+
+    Every reading also feeds the runaway watch (:mod:`tecctl.safety`); a loop that regulates to a
+    setpoint declares it with :meth:`set_target` so the watch can tell a stalled module.
     """
 
     #: name in the registry (``--driver NAME``)
@@ -88,10 +104,16 @@ class Driver(ABC):
     simulated: ClassVar[bool] = False
 
     def __init__(self, *, limits: Limits | None = None, timeout: float = 1.0,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, polarity: str = "normal") -> None:
         if timeout <= 0:
             raise ValueError("timeout must be positive")
+        if polarity not in POLARITIES:
+            raise ValueError(f"polarity must be one of {', '.join(POLARITIES)}, got {polarity!r}")
         self.limits = limits or Limits()
+        self.polarity = polarity
+        self._sign = -1.0 if polarity == "reversed" else 1.0
+        self.runaway = RunawayGuard(self.limits.current_a, RunawayLimits())
+        self._target: float | None = None
         self.timeout = timeout
         self.clock: Clock = clock or MonotonicClock()
         self._open = False
@@ -142,11 +164,14 @@ class Driver(ABC):
     # -- commands ----------------------------------------------------------------------------
     def enable_output(self) -> None:
         self._require_open()
+        self.runaway.reset()
         self._set_output(True)
         self._enabled = True
 
     def disable_output(self) -> None:
         self._setpoint = 0.0
+        self._target = None
+        self.runaway.reset()
         try:
             self._set_current(0.0)
         finally:
@@ -167,19 +192,34 @@ class Driver(ABC):
         if abs(amps) > lim:
             self.clamped_commands += 1
             amps = math.copysign(lim, amps)
-        self._set_current(amps)
+        self._set_current(self._sign * amps)
         self._setpoint = amps
         return amps
 
     @property
     def setpoint(self) -> float:
+        """The last commanded current (A, tecctl's sign convention)."""
         return self._setpoint
+
+    def set_target(self, tc: float | None) -> None:
+        """Declare the temperature (°C) the running loop regulates to (None: it has none, as a
+        sweep): the runaway watch then also stops a module that does not respond to a current
+        saturated toward it."""
+        self._target = tc
+
+    def restart_watch(self) -> None:
+        """Forget the runaway watch's history: for a driver whose module state jumps on purpose
+        (the simulator's new run), never to silence a trip."""
+        self.runaway.reset()
 
     def read(self) -> Sample:
         """Read one sample; trips (output off, :class:`LimitTrip`) outside the Tc window, on a
-        current beyond the limit, or on a reading that is not a number."""
+        current beyond the limit, a reading that is not a number, or a runaway
+        (:mod:`tecctl.safety`). The current is in tecctl's sign convention whatever the wiring."""
         self._require_open()
         s = self._read()
+        if self._sign < 0:
+            s = replace(s, current=-s.current)
         reason = None
         if not (math.isfinite(s.tc) and math.isfinite(s.current)):
             reason = f"board reports a non-numeric reading (Tc={s.tc}, I={s.current})"
@@ -188,6 +228,8 @@ class Driver(ABC):
                       f"[{self.limits.tc_min_c:g}, {self.limits.tc_max_c:g}] °C")
         elif abs(s.current) > 1.1 * self.limits.current_a + 0.01:
             reason = f"board reports {s.current:.3f} A beyond the {self.limits.current_a:g} A limit"
+        elif self._enabled:
+            reason = self.runaway.observe(s.t, s.tc, self._setpoint, self._target)
         if reason is not None:
             try:
                 self.disable_output()

@@ -12,7 +12,8 @@ and a non-zero exit; everything else is a bug and keeps its traceback.
      |    +-- DriverOperationError  a command failed (device error reply, protocol violation)
      |    |    +-- DeviceError          the board answered with an error code
      |    +-- DriverTimeout         no (valid) reply in time, after retries
-     +-- LimitTrip              a safety limit (current clamp, Tc window) stopped the run
+     +-- LimitTrip              a safety limit (current clamp, Tc window, runaway) stopped the run
+ +-- CommissioningFailed    the board failed ``tecctl check`` (polarity, sensor, readback): exit 9
  +-- VerificationFailed     tuned gains failed their own closed-loop check (exit 5)
 exit codes of a fit that did not accept its module (no error): 6 rejected, 7 model unidentified,
 8 unchecked (``VERDICT_EXIT``)
@@ -76,6 +77,22 @@ class DriverTimeout(DriverError):
 
 class LimitTrip(TecctlError):
     exit_code = 4
+
+
+#: the exit code of a board that failed its commissioning check (``tecctl check``, and the check
+#: ``excite`` / ``tune`` / ``control`` run first on a board): nothing drove the module
+EXIT_CHECK_FAILED = 9
+
+
+class CommissioningFailed(TecctlError):
+    """The board failed its commissioning check; ``result`` (a
+    :class:`~tecctl.commission.CheckResult`) holds what was found."""
+
+    exit_code = EXIT_CHECK_FAILED
+
+    def __init__(self, message: str, result: object = None) -> None:
+        super().__init__(message)
+        self.result = result
 
 
 class VerificationFailed(TecctlError):

@@ -18,7 +18,8 @@ from collections import deque
 from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
 from tecctl_drivers.emulators.mecom_emu import Out
 
-SUPPORTED_FAULTS = frozenset({"drop", "garble", "delay", "error", "nan", "range", "disconnect"})
+SUPPORTED_FAULTS = frozenset({"drop", "garble", "delay", "error", "nan", "range", "frozen",
+                              "disconnect"})
 IDN = "Arroyo Instruments,5305 TECSource (tecctl emulator),EMU00001,1.0"
 UNKNOWN, OUT_OF_RANGE, WRONG_MODE = 101, 102, 103
 MAX_CURRENT = 5.0

@@ -19,14 +19,21 @@ delay          the reply comes late (``delay_s``, default 0.5 s: past a typical 
 errorN         the board answers with device error code N (MeCom 1-9, ASCII/CAN their codes)
 nan            the temperature sensor fails: NaN from then on (latched)
 range          the temperature reads out of range (120 °C) from then on (latched)
+frozen         the temperature sensor comes off the module: it reads the value it had from then
+               on (latched), whatever the module does
 disconnect     the link drops (socket or pty closed; CAN node goes silent)
 stuck          (CAN) the board repeats its last status frame with a frozen counter
 =============  ==================================================================================
+
+Besides the faults, a board can be wired with its module's leads reversed (``leads="reversed"``,
+``tecctl emulate --leads reversed``): the output stage drives and reports its current as
+commanded, but through the module it flows the other way (a positive current cools).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -36,8 +43,10 @@ from tecctl.plant.module import build_module
 
 log = logging.getLogger(__name__)
 
-FAULT_NAMES = ("drop", "badcrc", "garble", "delay", "error", "nan", "range", "disconnect", "stuck")
-LATCHED = frozenset({"nan", "range"})
+FAULT_NAMES = ("drop", "badcrc", "garble", "delay", "error", "nan", "range", "frozen",
+               "disconnect", "stuck")
+LATCHED = frozenset({"nan", "range", "frozen"})
+LEADS = ("normal", "reversed")
 DEFAULT_AT = 50
 OUT_OF_RANGE_C = 120.0
 
@@ -141,12 +150,20 @@ class PlantBoard:
     :param watchdog_s: turn the output off when the host sends nothing for this long while the
         output is on (0 disables it). Protects the laser when the host process dies.
     :param hw_limit_a: the output stage's own maximum current (A).
+    :param leads: ``normal``, or ``reversed``: the module is wired the wrong way round (the board
+        reports the current it drives; the module sees its negative).
+    :param initial_tc: the module idles (no current, at rest) at this cold-side temperature
+        (°C): the ambient is shifted so that it rests there, as a board in a warm or cold room
+        does; None: the preset's ambient.
     """
 
     def __init__(self, preset: str = "paper", module: str | None = None, seed: int = 0,
                  clock: Clock | None = None, watchdog_s: float = 1.0, hw_limit_a: float = 4.0,
-                 noise: bool = True, dt: float = 0.01, defect: str | None = None) -> None:
-        self.preset, self.module, self.defect = preset, module, defect
+                 noise: bool = True, dt: float = 0.01, defect: str | None = None,
+                 leads: str = "normal", initial_tc: float | None = None) -> None:
+        if leads not in LEADS:
+            raise ConfigError(f"leads must be one of {', '.join(LEADS)}, got {leads!r}")
+        self.preset, self.module, self.defect, self.leads = preset, module, defect, leads
         self.clock: Clock = clock or MonotonicClock()
         self.sim = build_module(preset, module, dt=dt, noise_k=None if noise else 0.0, seed=seed,
                                 t0=self.clock.now(), defect=defect)
@@ -159,20 +176,29 @@ class PlantBoard:
         self.command_a = 0.0
         self.output_on = False
         self.sensor_fault: str | None = None
+        self._frozen_c = math.nan
         self.watchdog_trips = 0
         self._last_host = self.sim.t_plant
+        if initial_tc is not None:
+            self.sim.set_ambient(self.sim.t_amb + initial_tc - self.sim.plant.measured_tc())
+            self.sim.settle_at(initial_tc)  # at rest there (its holding current is now ~0)
 
     # -- plant -------------------------------------------------------------------------------
     def advance(self) -> None:
         """Integrate the plant up to the clock's present time (the module's fixed-step timeline,
         shared with the ``sim`` driver: :meth:`SimulatedModule.advance`)."""
-        self.sim.advance(self.clock.now(), self.applied_current())
+        self.sim.advance(self.clock.now(), self.module_current())
 
     def applied_current(self) -> float:
         if not self.output_on:
             return 0.0
         lim = min(self.limit_a, self.hw_limit_a)
         return max(-lim, min(lim, self.command_a))
+
+    def module_current(self) -> float:
+        """The current through the module (A, + heats its cold side): the output's, or its
+        negative with reversed leads."""
+        return -self.applied_current() if self.leads == "reversed" else self.applied_current()
 
     def set_output(self, on: bool) -> None:
         self.advance()
@@ -193,6 +219,8 @@ class PlantBoard:
             return float("nan")
         if self.sensor_fault == "range":
             return OUT_OF_RANGE_C
+        if self.sensor_fault == "frozen":
+            return self._frozen_c
         return self.sim.measure_tc()
 
     def sink(self) -> float:
@@ -200,9 +228,11 @@ class PlantBoard:
         return self.sim.sink()
 
     def voltage(self) -> float:
-        """Terminal voltage: I R + Seebeck EMF across the module."""
+        """Terminal voltage: I R + Seebeck EMF across the module (seen from the board's
+        terminals: reversed leads flip it)."""
         self.advance()
-        return self.sim.voltage(self.applied_current())
+        v = self.sim.voltage(self.module_current())
+        return -v if self.leads == "reversed" else v
 
     # -- host activity and the watchdog --------------------------------------------------------
     def host_seen(self) -> None:
@@ -222,4 +252,6 @@ class PlantBoard:
 
     def apply_fault(self, fault: Fault) -> None:
         if fault.name in LATCHED:
+            if fault.name == "frozen" and self.sensor_fault != "frozen":
+                self._frozen_c = self.cold_side()  # the last reading it took, from now on
             self.sensor_fault = fault.name

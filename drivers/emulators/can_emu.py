@@ -25,7 +25,7 @@ from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
 log = logging.getLogger(__name__)
 
 SUPPORTED_FAULTS = frozenset({"drop", "badcrc", "garble", "delay", "error", "nan", "range",
-                              "disconnect", "stuck"})
+                              "frozen", "disconnect", "stuck"})
 COMMAND_BASE, STATUS_BASE = 0x200, 0x180
 SNA_RAW = -(1 << 17)
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from tecctl_drivers.emulators.board import Fault, FaultPlan, PlantBoard
 
 SUPPORTED_FAULTS = frozenset({"drop", "badcrc", "garble", "delay", "error", "nan", "range",
-                              "disconnect"})
+                              "frozen", "disconnect"})
 IDENT = "TEC-1091 tecctl-emu"  # padded to exactly 20 characters on the wire
 BROADCAST = 0xFF
 

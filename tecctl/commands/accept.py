@@ -9,6 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from tecctl.commands.common import (
+    TC_MAX_DEFAULT,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -62,7 +63,7 @@ def accept(
     timeout: TimeoutOpt = None,
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
-    tc_max: TcMaxOpt = 85.0,
+    tc_max: TcMaxOpt = TC_MAX_DEFAULT,
     plot: Annotated[Path | None, typer.Option(help="Write the closed-loop run's plot (PNG).")
                     ] = None,
     json_out: JsonOpt = False,

@@ -2,7 +2,7 @@
 
 Exit codes (the error edge, :func:`error_edge`): 0 success; 1 a run that failed; 2 bad input (a
 :class:`~tecctl.errors.ConfigError`, a bad log, the record); 3 a driver or board fault; 4 a safety
-limit tripped; 130 interrupted (Ctrl-C, SIGINT); 143 terminated (SIGTERM); 129 hung up (SIGHUP).
+limit tripped (window, runaway); 9 a board failed its commissioning check; 130 interrupted (Ctrl-C, SIGINT); 143 terminated (SIGTERM); 129 hung up (SIGHUP).
 Every one of them leaves the TEC output disabled: SIGTERM and SIGHUP are raised in the main
 thread as :class:`Terminated`, a :class:`KeyboardInterrupt`, so they unwind through exactly the
 code Ctrl-C does (the driver's ``__exit__`` turns the output off, the log is closed with the
@@ -25,6 +25,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 
+from tecctl.driver import DEFAULT_TC_MAX_C, DEFAULT_TC_MIN_C
 from tecctl.errors import ConfigError, TecctlError
 from tecctl.jsonable import json_default
 from tecctl.plant.foreign import FAMILIES
@@ -64,7 +65,19 @@ RealtimeOpt = Annotated[bool, typer.Option(help="Run the simulator in wall-clock
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")]
 CurrentLimitOpt = Annotated[float, typer.Option(help="Current clamp (A).")]
 TcMinOpt = Annotated[float, typer.Option(help="Lower edge of the Tc safety window (°C).")]
-TcMaxOpt = Annotated[float, typer.Option(help="Upper edge of the Tc safety window (°C).")]
+TcMaxOpt = Annotated[float, typer.Option(
+    help="Upper edge of the Tc safety window (°C); default 75, a DFB laser's rated case "
+         "temperature.")]
+#: the default window's edges (°C): :class:`tecctl.driver.Limits`'s
+TC_MIN_DEFAULT = DEFAULT_TC_MIN_C
+TC_MAX_DEFAULT = DEFAULT_TC_MAX_C
+PolarityOpt = Annotated[str, typer.Option(
+    help="normal, or reversed: the module's leads are wired the wrong way round (a positive "
+         "board current cools); tecctl then flips every command and current readback at the "
+         "driver, so controllers and logs keep its sign (+ heats).", envvar="TECCTL_POLARITY")]
+NoCheckOpt = Annotated[bool, typer.Option(
+    "--no-check", help="On a board: skip the commissioning check (sensor, current readback, "
+                       "polarity pulse) that runs before anything drives the module.")]
 DbOpt = Annotated[str | None, typer.Option(
     "--db", help="Calibration record (SQLite); default ./tecctl.db.", envvar="TECCTL_DB")]
 StationOpt = Annotated[str | None, typer.Option(
@@ -168,13 +181,19 @@ def make_limits(current_limit: float, tc_min: float, tc_max: float) -> Any:
 
 
 def build_driver(cls: type[Any], limits: Any, *, preset: str | None, module: str | None,
-                 seed: int | None, realtime: bool, **link: Any) -> Any:
+                 seed: int | None, realtime: bool, polarity: str = "normal", **link: Any) -> Any:
     """The (not yet open) driver of ``--driver``: the simulator's options only when it is the
     simulator, and whichever link options (port, address, baud, interface, channel, timeout)
-    the user set."""
+    the user set; ``--polarity`` when it is not the default (a driver that cannot flip its
+    sign refuses it)."""
+    from tecctl.driver import POLARITIES
+
+    if polarity not in POLARITIES:
+        raise ConfigError(f"--polarity {polarity!r}: choose one of {', '.join(POLARITIES)}")
     sim = ({"preset": preset, "module": module, "seed": seed, "realtime": realtime}
            if cls.simulated else {})
-    return cls(limits=limits, **driver_options(cls, {**sim, **link}))
+    wiring = {"polarity": polarity} if polarity != "normal" else {}
+    return cls(limits=limits, **driver_options(cls, {**sim, **link, **wiring}))
 
 
 def _strict(o: Any) -> Any:

@@ -9,6 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tecctl.commands.common import (
+    TC_MAX_DEFAULT,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -19,6 +20,8 @@ from tecctl.commands.common import (
     JsonOpt,
     LotOpt,
     ModuleOpt,
+    NoCheckOpt,
+    PolarityOpt,
     PortOpt,
     PresetOpt,
     RealtimeOpt,
@@ -79,9 +82,11 @@ def control(
     interface: InterfaceOpt = None,
     channel: ChannelOpt = None,
     timeout: TimeoutOpt = None,
+    polarity: PolarityOpt = "normal",
+    no_check: NoCheckOpt = False,
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
-    tc_max: TcMaxOpt = 85.0,
+    tc_max: TcMaxOpt = TC_MAX_DEFAULT,
     seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
     preroll: Annotated[float, typer.Option(
         help="Seconds to hold the initial setpoint before a run on real boards (unlogged).")] = 60.0,
@@ -124,12 +129,17 @@ def control(
 
         def make_driver() -> Any:
             return build_driver(cls, limits, preset=preset, module=module, seed=seed,
-                                realtime=realtime, port=port, address=address, baud=baud,
+                                realtime=realtime, polarity=polarity, port=port, address=address, baud=baud,
                                 interface=interface, channel=channel, timeout=timeout)
 
         require_plant_controls(scen, make_driver())  # before anything runs or is tuned
         if overshoot_mk is not None and not overshoot_mk > 5.0:
             raise ConfigError("--overshoot-mk must be > 5 (the MPC keeps 5 mK for model error)")
+        if not cls.simulated and not no_check:  # before anything (a tune included) drives it
+            from tecctl.commands.check import check_board
+
+            with make_driver() as board:
+                check_board(board)
 
         def resources_for(row: list[str]) -> Any:
             res = controller_resources(row, model, estimator, meas_noise_mk, q_dist, q_boost,

@@ -37,10 +37,14 @@ def emulate(
         help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
              "weak-bond; tecctl.plant.defects).")] = None,
     module: ModuleOpt = None,
+    leads: Annotated[str, typer.Option(
+        help="normal, or reversed: the module wired the wrong way round (a positive current "
+             "cools it; `tecctl check` must catch it).")] = "normal",
     seed: Annotated[int, typer.Option(help="Sensor-noise seed.")] = 0,
     fault: Annotated[list[str] | None, typer.Option(
         "--fault", help="Inject a fault: NAME[@N|@Ts][+] with NAME one of drop, badcrc, garble, "
-                        "delay, errorN, nan, range, disconnect, stuck (CAN). Repeatable.")] = None,
+                        "delay, errorN, nan, range, frozen, disconnect, stuck (CAN). "
+                        "Repeatable.")] = None,
     fault_delay: Annotated[float, typer.Option(help="Seconds a 'delay' fault holds a reply.")
                            ] = 0.5,
     watchdog: Annotated[float | None, typer.Option(
@@ -68,11 +72,12 @@ def emulate(
             raise ConfigError("choose one of --tcp and --pty")
         stop = threading.Event()
         server = make_emulator(board, tcp=tcp, pty=pty, host=host, preset=preset, module=module, defect=defect,
-                               seed=seed, faults=fault or [], fault_delay=fault_delay,
+                               seed=seed, faults=fault or [], fault_delay=fault_delay, leads=leads,
                                watchdog=watchdog, address=address, interface=interface,
                                channel=channel)
         where = server["where"]
-        typer.echo(f"{board} emulator ({preset}{', module ' + module if module else ''}) "
+        typer.echo(f"{board} emulator ({preset}{', module ' + module if module else ''}"
+                   f"{', leads reversed' if leads == 'reversed' else ''}) "
                    f"on {where}", err=True)
         typer.echo(where)  # the one line a script reads: a pyserial URL, a pty path or a bus
         t_end = None if duration is None else time.monotonic() + duration
@@ -107,14 +112,15 @@ def make_emulator(board: str, *, tcp: int | None = None, pty: bool = False,
                   seed: int = 0, faults: list[str] | None = None, fault_delay: float = 0.5,
                   watchdog: float | None = None, address: int | None = None,
                   interface: str | None = None, channel: str | None = None,
-                  clock: Any = None) -> dict[str, Any]:
+                  clock: Any = None, leads: str = "normal") -> dict[str, Any]:
     """Build and start an emulator; returns ``where`` (URL, path or bus), ``alive``, ``stop``,
     and the ``board`` (the protocol object) and ``plant`` (its :class:`PlantBoard`)."""
     from tecctl_drivers.emulators.board import FaultPlan, PlantBoard
 
     if watchdog is None:
         watchdog = 0.5 if board == "can" else 1.0
-    plant = PlantBoard(preset=preset, module=module, defect=defect, seed=seed, clock=clock, watchdog_s=watchdog)
+    plant = PlantBoard(preset=preset, module=module, defect=defect, seed=seed, clock=clock,
+                       watchdog_s=watchdog, leads=leads)
     if board == "can":
         import can
 

@@ -9,6 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tecctl.commands.common import (
+    TC_MAX_DEFAULT,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -19,6 +20,8 @@ from tecctl.commands.common import (
     JsonOpt,
     LotOpt,
     ModuleOpt,
+    NoCheckOpt,
+    PolarityOpt,
     PortOpt,
     PresetOpt,
     RealtimeOpt,
@@ -57,9 +60,11 @@ def excite(
     interface: InterfaceOpt = None,
     channel: ChannelOpt = None,
     timeout: TimeoutOpt = None,
+    polarity: PolarityOpt = "normal",
+    no_check: NoCheckOpt = False,
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
-    tc_max: TcMaxOpt = 85.0,
+    tc_max: TcMaxOpt = TC_MAX_DEFAULT,
     force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
     db: DbOpt = None,
     station: StationOpt = None,
@@ -83,7 +88,8 @@ def excite(
         prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
         cls = get_driver_class(driver)
         drv = build_driver(cls, limits, preset=preset, module=module, seed=prof.seed,
-                           realtime=realtime, defect=defect, port=port, address=address, baud=baud,
+                           realtime=realtime, defect=defect, polarity=polarity, port=port,
+                           address=address, baud=baud,
                            interface=interface, channel=channel, timeout=timeout)
         from tecctl.db import open_db, sweep_sha256, try_record
 
@@ -101,6 +107,11 @@ def excite(
         try:
             with drv:
                 writer.meta["device"] = drv.describe()
+                from tecctl.commands.check import check_board
+
+                checked = check_board(drv, skip=no_check)
+                if checked is not None:
+                    writer.meta["check"] = checked.to_dict()
                 with Progress(TextColumn("[bold]excite[/] {task.description}"), BarColumn(),
                               TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
                               TimeRemainingColumn(), console=err_console, transient=json_out,

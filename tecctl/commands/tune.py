@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from tecctl.commands.common import (
+    TC_MAX_DEFAULT,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -20,6 +21,8 @@ from tecctl.commands.common import (
     InterfaceOpt,
     JsonOpt,
     ModuleOpt,
+    NoCheckOpt,
+    PolarityOpt,
     PortOpt,
     PresetOpt,
     RealtimeOpt,
@@ -68,9 +71,11 @@ def tune(
     interface: InterfaceOpt = None,
     channel: ChannelOpt = None,
     timeout: TimeoutOpt = None,
+    polarity: PolarityOpt = "normal",
+    no_check: NoCheckOpt = False,
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
-    tc_max: TcMaxOpt = 85.0,
+    tc_max: TcMaxOpt = TC_MAX_DEFAULT,
     seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
     search: Annotated[bool, typer.Option(
         help="After the rule's gains pass, search 2-DOF PID gains in closed loop on the same "
@@ -112,12 +117,15 @@ def tune(
         limits = make_limits(current_limit, tc_min, tc_max)
         cls = get_driver_class(driver)
         drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
-                           realtime=realtime, port=port, address=address, baud=baud,
+                           realtime=realtime, polarity=polarity, port=port, address=address, baud=baud,
                            interface=interface, channel=channel, timeout=timeout)
         test_opts: dict[str, float] = {"preroll_s": preroll}
         if method == "relay":
             test_opts.update(relay_a=relay_a, hysteresis_k=1e-3 * hysteresis_mk)
         with drv, _search_progress(search and not json_out, search_evals) as progress:
+            from tecctl.commands.check import check_board
+
+            check_board(drv, skip=no_check)
             res = tune_verified(drv, method, rule, setpoint, test_opts, model=model,
                                 model_stats=stats, limit_a=float(limits.current_a),
                                 check_step=check_step, check_tries=check_tries, detune=detune,

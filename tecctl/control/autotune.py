@@ -156,6 +156,7 @@ def _hold(driver: Driver, setpoint: float, dt: float, preroll_s: float) -> float
         driver.set_current(u0)
         return u0
     driver.enable_output()
+    driver.set_target(setpoint)  # the runaway watch knows what the pre-roll holds
     first = driver.read()
     pi = PID(0.3, 0.05, 0.0, limit_a=driver.limits.current_a, integrator=first.current)
     clock = driver.clock
@@ -177,6 +178,7 @@ def _relay_phase(driver: Any, setpoint: float, u0: float, d1: float, d2: float,
                  dt: float) -> dict[str, Any]:
     """One relay run at ``setpoint``; the statistics of its second half (whole periods)."""
     clock = driver.clock
+    driver.set_target(setpoint)
     t0 = clock.now()
     n = round(max_time_s / dt)
     y_arr, u_arr = np.empty(n), np.empty(n)
@@ -277,6 +279,7 @@ def step_test(driver: Any, setpoint: float = 25.0, step_fraction: float = 0.1,
     du = step_fraction * lim
     if u0 + du > lim:
         du = -du
+    driver.set_target(None)  # open loop from here: the watch's setpoint-free rules only
     clock = driver.clock
     t0 = clock.now()
     n = round(duration_s / dt)

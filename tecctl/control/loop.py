@@ -69,7 +69,8 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     board the loop first runs ``preroll_s`` seconds at that setpoint, unlogged. A scenario that
     changes the heat load or the ambient needs a driver with
     :class:`~tecctl.control.plantcontrols.PlantControls` (else a ConfigError, before anything
-    runs).
+    runs). Each cycle's setpoint is declared to the driver's runaway watch
+    (:meth:`~tecctl.driver.Driver.set_target`).
     """
     controls = require_plant_controls(scenario, driver)
     clock = driver.clock
@@ -91,6 +92,7 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     else:
         first = driver.read()
         controller.reset(first.tc, first.current)
+        driver.set_target(scenario.initial_tc)  # the runaway watch knows what the loop holds
         t_pre = clock.now()
         k = 0
         while clock.now() - t_pre < preroll_s:
@@ -116,8 +118,9 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
                 controls.set_heat_load(base_q + scenario.disturbance("heat_load", tk))
             if "ambient" in kinds:
                 controls.set_ambient(base_ta + scenario.disturbance("ambient", tk))
-        s = driver.read()
         r = scenario.setpoint(tk)
+        driver.set_target(r)
+        s = driver.read()
         c0 = time.perf_counter()
         u = controller.update(r, s.tc, s.current, dt)
         comp[k] = time.perf_counter() - c0
@@ -141,6 +144,7 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
             overruns += 1
         if progress is not None and k % 100 == 0:
             progress(tk, s.tc, u)
+    driver.set_target(None)
     if writer is not None:
         writer.end_run()
     res = LoopResult(t_arr, meas, truth[:, 0] if has_truth else None,
