@@ -39,7 +39,7 @@ class RunawayLimits:
 
     #: a command at or beyond this fraction of the current limit counts as saturated
     pinned_fraction: float = 0.98
-    against_s: float = 1.0
+    against_s: float = 0.5
     against_k: float = 0.2
     stall_s: float = 3.0
     stall_k: float = 0.02

@@ -81,8 +81,9 @@ def run_excite(board: str, faults: list[str], out: Path, monkeypatch: pytest.Mon
     """``tecctl excite`` in-process against an emulator on a virtual clock."""
     with emulated(board, faults, monkeypatch) as rig:
         result = CliRunner().invoke(app, [
-            "excite", "--driver", board, *rig.cli_options, "--timeout", "0.1", "--profile",
-            "quick", "--duration", str(duration), "--out", str(out), "--force"])
+            # --no-check: the faults are scheduled by request number within the run itself
+            "excite", "--driver", board, *rig.cli_options, "--no-check", "--timeout", "0.1",
+            "--profile", "quick", "--duration", str(duration), "--out", str(out), "--force"])
         off = output_ends_off(rig)
     return result, {"off": off, "plant": rig.plant, "board": rig.board}
 
@@ -179,8 +180,8 @@ def run_control(board: str, faults: list[str], tmp: Path, monkeypatch: pytest.Mo
         monkeypatch.setattr(plant, "set_command", record)
         (tmp / "scenario.toml").write_text(SCENARIO)
         result = CliRunner().invoke(app, [
-            "control", "-c", "pid", "--driver", board, *rig.cli_options, "--timeout", "0.1",
-            "-s", str(tmp / "scenario.toml"), "--preroll", "0", "--log", str(tmp / "log"),
+            "control", "-c", "pid", "--driver", board, *rig.cli_options, "--no-check",
+            "--timeout", "0.1", "-s", str(tmp / "scenario.toml"), "--preroll", "0", "--log", str(tmp / "log"),
             "--force", "--json"])
         off = output_ends_off(rig)
     return result, {"off": off, "plant": plant, "board": rig.board, "received": received}

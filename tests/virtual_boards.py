@@ -177,16 +177,18 @@ class Rig:
 
 def make_rig(kind: str, *, faults: Sequence[str] = (), fault_delay: float = 0.5,
              watchdog: float | None = None, module: str | None = None, noise: bool = True,
-             seed: int = 0) -> Rig:
+             seed: int = 0, preset: str = "paper", leads: str = "normal",
+             initial_tc: float | None = None) -> Rig:
     """An emulated ``kind`` board (mecom, ascii, can) with ``faults`` (``--fault`` specs); the
-    watchdog defaults to the emulator's (1 s serial, 0.5 s CAN)."""
+    watchdog defaults to the emulator's (1 s serial, 0.5 s CAN). ``leads``, ``initial_tc``:
+    :class:`PlantBoard`'s (a module wired the wrong way round, its idle temperature)."""
     clock = VirtualClock()
     name = next(_names)
     if watchdog is None:
         watchdog = 0.5 if kind == "can" else 1.0
     board_clock = VirtualClock() if kind == "can" else clock
-    plant = PlantBoard(module=module, seed=seed, clock=board_clock, watchdog_s=watchdog,
-                       noise=noise)
+    plant = PlantBoard(preset=preset, module=module, seed=seed, clock=board_clock,
+                       watchdog_s=watchdog, noise=noise, leads=leads, initial_tc=initial_tc)
     link: BoardLink | CanLink
     if kind == "can":
         plan = FaultPlan.parse(list(faults), can_emu.SUPPORTED_FAULTS, fault_delay)
