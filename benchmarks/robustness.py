@@ -166,7 +166,8 @@ def run_module(family: str, module: str, out: Path, fast: bool) -> dict[str, flo
     runs, work = out / "runs", out / "work" / family / module
     runs.mkdir(parents=True, exist_ok=True)
     work.mkdir(parents=True, exist_ok=True)
-    limits = Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0)  # the CLI's defaults
+    # the window of the committed report (the CLI default before issue 17 made it 75 °C)
+    limits = Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0)
     cost: dict[str, float] = {}
 
     def driver(seed: int) -> Any:

@@ -17,7 +17,7 @@ def validated_model_driver(params: dict[str, Any], seed: int = 0) -> Any:
     from tecctl.plant.params import PlantParams
 
     plant = PlantParams.from_dict(dict(params))
-    return get_driver_class("sim")(limits=Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0),
+    return get_driver_class("sim")(limits=Limits(current_a=1.5),
                                    preset=plant, seed=seed)
 
 

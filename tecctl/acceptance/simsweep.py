@@ -19,7 +19,7 @@ def simulated_sweep(preset: str, serial: str | None, out: str | Path, *,
     from tecctl.sweep import SENSOR_COLUMNS, run_sweep
 
     prof = load_profile(profile, duration=duration, max_current=current_limit)
-    limits = Limits(current_a=current_limit, tc_min_c=-5.0, tc_max_c=85.0)
+    limits = Limits(current_a=current_limit)  # the CLI's default window
     sim = get_driver_class("sim")  # through the registry: the library names no driver module
     drv = sim(preset=preset, module=serial, seed=prof.seed, limits=limits, defect=defect)
     meta = {"kind": "sweep", "module": serial, "driver": "sim", "preset": preset,

@@ -39,7 +39,7 @@ def mpc_twin_check(resources: Any, build: Callable[[], Controller]) -> dict[str,
     criteria = {"band_k": BAND_K, "max_overshoot_k": TWIN_MAX_OVERSHOOT_K,
                 "max_settling_s": 0.5 * TWIN_HOLD_S, "osc_window_s": 2.0}
     ctrl = build()
-    sim = get_driver_class("sim")(limits=Limits(current_a=1.5, tc_min_c=-5.0, tc_max_c=85.0),
+    sim = get_driver_class("sim")(limits=Limits(current_a=1.5),
                                   preset=resources.greybox, seed=0)
     with sim:
         out = run_closed_loop(sim, ctrl, scen, dt=resources.dt)
