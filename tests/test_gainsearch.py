@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -151,3 +152,34 @@ def test_tune_cli_writes_the_search_and_no_search_leaves_it_out(tmp_path: Path) 
     assert got.searched is None and got.test["search"] == "off"
     r3 = runner.invoke(app, ["tune", "--out", str(b), "--force", "--search-evals", "1"])
     assert r3.exit_code == 2 and "--search-evals" in r3.output and "Traceback" not in r3.output
+
+
+def test_a_trial_the_driver_stops_is_infeasible_and_too_many_stop_the_search(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The runaway watch or the window may stop a wild trial (output off, LimitTrip): the search
+    scores it infeasible and goes on, re-prerolling; more than MAX_TRIPS such stops mean the
+    module, not the gains, and the search stops as every loop does."""
+    import tecctl.control.gainsearch as gs
+    from tecctl.errors import LimitTrip
+
+    real = gs.run_closed_loop
+    calls = {"n": 0}
+
+    def tripping(every: int) -> Any:
+        def run(*args: Any, **kwargs: Any) -> Any:
+            calls["n"] += 1
+            if calls["n"] % every == 1:
+                raise LimitTrip("runaway: cold side moving against a saturated current")
+            return real(*args, **kwargs)
+        return run
+
+    with SimDriver(preset="butterfly", module=SERIAL) as drv:
+        rule = verify_gains(drv, autotune(drv, "relay", "amigo", 25.0), 25.0)
+        monkeypatch.setattr(gs, "run_closed_loop", tripping(5))  # trials 1, 6, 11 stop
+        found = gs.search_gains(drv, rule, 25.0, max_evals=12)
+        assert found is not None and found.verified
+        assert len(found.test["search"]["trips"]) == 3
+        calls["n"] = 0
+        monkeypatch.setattr(gs, "run_closed_loop", tripping(2))  # every other trial stops
+        with pytest.raises(LimitTrip):
+            gs.search_gains(drv, rule, 25.0, max_evals=12)

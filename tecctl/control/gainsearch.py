@@ -58,7 +58,7 @@ from tecctl.control.registry import GAINS, ControllerResources, ControllerSpec, 
 from tecctl.control.scenarios import Scenario
 from tecctl.control.tuning import TuneResult, Verification, VerifyTry
 from tecctl.control.verify import OSC_HALF_CYCLES, oscillation_half_cycles, score_try
-from tecctl.errors import ConfigError
+from tecctl.errors import ConfigError, LimitTrip
 
 #: the setpoint changes of one trial, relative to the tuning setpoint (K)
 SEARCH_PATTERN_K = (2.0, -1.0, 0.0, -1.0, -0.5)
@@ -88,6 +88,8 @@ SCREEN_SPAN = np.array([[math.log(0.3), math.log(10.0)], [math.log(0.3), math.lo
                         [math.log(0.3), math.log(3.0)], [0.0, 1.0], [math.log(0.3), math.log(3.0)],
                         [0.0, 1.0], [math.log(0.3), math.log(3.0)]])
 COMPASS_STARTS = 2
+#: trials the driver may stop (window or runaway watch) before the search stops too
+MAX_TRIPS = 3
 MIN_STEP = 0.04
 
 
@@ -184,14 +186,29 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
     scen = pattern_scenario(r, hold_s)
     board_preroll = 0.0 if isinstance(driver, PlantControls) else preroll_s
     seen: dict[tuple[float, ...], Trial] = {}
+    trips: list[str] = []
+    preroll = [board_preroll]  # the next trial's pre-roll: the first, and after a trip
 
     def evaluate(theta: np.ndarray) -> Trial:
         theta = np.clip(theta, BOUNDS[:, 0], BOUNDS[:, 1])
         key = tuple(np.round(theta, 6))
         if key in seen:
             return seen[key]
-        out = run_closed_loop(driver, SearchedPid(gains_at(start, theta)), scen, dt=dt,
-                              preroll_s=board_preroll if not seen else 0.0)
+        try:
+            out = run_closed_loop(driver, SearchedPid(gains_at(start, theta)), scen, dt=dt,
+                                  preroll_s=preroll[0])
+        except LimitTrip as exc:
+            # the driver stopped this trial (window or runaway watch) and disabled the output:
+            # the gains are infeasible; a few such trials are a search, more are a module
+            # that something is wrong with, and the search stops as every loop does
+            trips.append(str(exc))
+            if len(trips) > MAX_TRIPS:
+                raise
+            preroll[0] = board_preroll
+            trial = Trial(theta, math.inf, {"trip": 1.0})
+            seen[key] = trial
+            return trial
+        preroll[0] = 0.0
         cost, metrics = trial_cost(out.t, smoothed(out.tc_meas), out.current, scen,
                                    max_overshoot_k)
         trial = Trial(theta, cost, metrics)
@@ -245,6 +262,8 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
                 steps *= 0.5
 
     ranked = sorted(seen.values(), key=lambda x: x.cost)
+    if not math.isfinite(ranked[0].cost):
+        return None
     check = pattern_scenario(r, check_hold_s, "gain-search-check")
     criteria = {"band_k": BAND_K, "max_overshoot_k": check_overshoot_k,
                 "max_settling_s": 0.5 * check_hold_s, "osc_window_s": 5.0}
@@ -254,9 +273,19 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
               "pattern_k": list(SEARCH_PATTERN_K), "screened": len(screen),
               "starts": [list(map(float, s)) for s in starts],
               "best_cost": ranked[0].cost, "best_metrics": ranked[0].metrics}
-    for trial in ranked[:check_candidates]:
+    record["trips"] = trips
+    for trial in [t for t in ranked if math.isfinite(t.cost)][:check_candidates]:
         cand = gains_at(start, trial.theta)
-        out = run_closed_loop(driver, SearchedPid(cand), check, dt=dt)
+        try:
+            out = run_closed_loop(driver, SearchedPid(cand), check, dt=dt,
+                                  preroll_s=preroll[0])
+        except LimitTrip as exc:  # stopped by the driver: not these gains
+            trips.append(str(exc))
+            if len(trips) > MAX_TRIPS:
+                raise
+            preroll[0] = board_preroll
+            continue
+        preroll[0] = 0.0
         tc = out.tc_true if out.tc_true is not None else out.tc_meas
         metrics, failures = score_try(out.t, tc, check, criteria)
         ver.tries.append(VerifyTry(cand.kp, cand.ki, cand.kd, cand.tracking_time_s, 1.0,
