@@ -672,7 +672,13 @@ def write_report(out: Path, report: Path, families: list[str], meta: dict[str, A
     if fails or fit_fails:
         L.append("\n## Failures\n")
         L += [f"- {fam} {m}: fit: {e}" for fam, m, e in fit_fails]
-        L += [f"- {fam} `{c}` {x}" for fam, c, x in fails]
+        # one line per family, controller and reason: the runs it hit, listed
+        grouped: dict[tuple[str, str, str], list[str]] = {}
+        for fam, c, x in fails:
+            where, _, why = x.partition(": ")
+            grouped.setdefault((fam, c, why), []).append(where)
+        L += [f"- {fam} `{c}` ({len(runs)} run(s): {', '.join(runs)}): {why}"
+              for (fam, c, why), runs in grouped.items()]
     cost = meta.get("cost") or {}
     if cost:
         L.append("\n## Cost per module (wall and CPU seconds, as measured when each stage ran)\n")
