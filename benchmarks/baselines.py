@@ -31,6 +31,7 @@ from tecctl.commands.control_setup import tune_on_driver
 from tecctl.control.autotune import TuneResult
 from tecctl.control.build import build_controller
 from tecctl.control.loop import run_closed_loop
+from tecctl.control.metrics import BAND_K
 from tecctl.control.registry import ControllerResources, NoiseOptions
 from tecctl.control.scenarios import Disturbance, Scenario, load_scenario
 from tecctl.plant.params import module_params
@@ -307,29 +308,65 @@ def write_report(out: Path) -> None:
         L.append(f"- `{preset}`: {len(rows) - len(missed)} of {len(rows)} goals met. "
                  + ("; ".join(f"{name} = {f(val)} ({verdict})" for name, val, verdict in missed)
                     or "all met") + ".")
-    L.append(
-        "\nEvery NO above is a goal that the bound alone already misses: no controller can meet "
-        "it on this plant. On `paper` the cold node is driven directly (the Peltier current "
-        "reaches T_c within a period), so a well-tuned PI is already near the time-optimal "
-        "step (0.24 s against 0.16 s) and '≤ 0.5× the auto-tuned settling' would mean settling "
-        "before T_c can even reach the band at full current; the tracking RMSE of a 2–3 K step "
-        "is fixed by the current-limited rise (every controller, the auto-tuned PID included, "
-        "rides the ±1.5 A limit there); the disturbance peak is the kick of the one period "
-        "before any controller can react. 'Undecided' rows: on `butterfly` the bracket's ends "
-        "differ (0.10 s: first entry to the band; 0.45 s: dead-beat), so whether `mpc` is within "
-        "1.5× of the true optimum can be decided only against the upper end (met); the "
-        "linearised LP estimate is not a bound (its re-simulation violates the band).\n\n"
-        "Trade-offs the goals do not score, for the record: on `butterfly` `mpc` overshoots the "
-        "2 K step by ~350 mK for ~0.1 s (minimising squared error, it pre-heats the mount "
-        "through the fast cold node; settling and RMSE are at the bound; a laser line that "
-        "cares about the overshoot itself would want an overshoot constraint, not built); the "
-        "low steady-state process noise that gives the stability figures lets a 1 K ambient "
-        "ramp through as a mean error of ~2 mK on `paper` (vs 0.96 mK auto-tuned; still 5× "
-        "inside ±10 mK).")
+    L.append(not_met_prose(runs, bounds, summary))
     L.append("\nFigures (both presets side by side, true T_c or its error above the current): "
              + ", ".join(f"`baselines_{k}.png` ({v[0]} on {v[1]}: {', '.join(v[2])})"
                          for k, v in FIGURES.items()) + ".\n")
     (out / "baselines.md").write_text("\n".join(L) + "\n")
+
+
+def not_met_prose(runs: dict[Any, Any], bounds: dict[str, Any], summary: dict[str, list[Goal]]
+                  ) -> str:
+    """Why the unmet goals are unmet, and the trade-offs the goals do not score; every figure
+    from the cached runs and bounds."""
+    def g(preset: str, sc: str, c: str, k: str) -> Any:
+        return (runs.get((preset, sc, FIT_ON, c)) or {}).get(k)
+
+    def bracket(preset: str) -> dict[str, Any]:
+        return (bounds.get(preset, {}).get("step") or {}).get("bracket") or {}
+
+    out = []
+    hard_no = [name for rows in summary.values() for name, _, _, _, v in rows
+               if v.startswith("NO") and "physically impossible" not in v]
+    out.append("\nEvery NO above is a goal that the bound alone already misses: no controller can "
+               "meet it on this plant." if not hard_no else
+               "\nNot every NO above is physically impossible: " + "; ".join(hard_no) + ".")
+    pa, pb = bracket("paper"), bracket("butterfly")
+    at_paper = g("paper", "step", "autotuned-pid", "settling_s")
+    if pa and at_paper is not None:
+        out.append(f" On `paper` the cold node is driven directly (the Peltier current reaches T_c "
+                   f"within a period), so a well-tuned PI is already near the time-optimal step "
+                   f"({f(at_paper)} s against {f(pa.get('upper_s'))} s) and '≤ 0.5× the auto-tuned "
+                   "settling' would mean settling before T_c can even reach the band at full "
+                   "current; the tracking RMSE of a multi-kelvin step is fixed by the "
+                   "current-limited rise (every controller, the auto-tuned PID included, rides the "
+                   "current limit there); the disturbance peak is the kick of the one period "
+                   "before any controller can react.")
+    undecided = [name for name, _, _, _, v in summary.get("butterfly", [])
+                 if v.startswith("undecided")]
+    if pb and undecided:
+        out.append(f" 'Undecided' rows: on `butterfly` the bracket's ends differ "
+                   f"({f(pb.get('lower_s'))} s: first entry to the band; {f(pb.get('upper_s'))} "
+                   f"s: dead-beat), so whether `{BEST}` is within 1.5× of the true optimum can be "
+                   "decided only against the upper end; the linearised LP estimate is not a "
+                   "bound.")
+    over = g("butterfly", "step", BEST, "overshoot_mk")
+    amb, amb_at = (g("paper", "step+ambient", c, "ss_error_mk") for c in (BEST, "autotuned-pid"))
+    trade = []
+    if over is not None:
+        trade.append(f"on `butterfly` `{BEST}` overshoots the step by {f(over, 1)} mK (minimising "
+                     "squared error, it pre-heats the mount through the fast cold node; a laser "
+                     "line that cares about the overshoot itself would want the opt-in overshoot "
+                     "constraint)")
+    if amb is not None and amb_at is not None:
+        trade.append(f"the low steady-state process noise that gives the stability figures lets "
+                     f"the ambient ramp through as a mean error of {f(amb)} mK on `paper` (vs "
+                     f"{f(amb_at)} mK auto-tuned; {f(1e3 * BAND_K / amb, 1) if amb else 'n/a'}× "
+                     f"inside ±{1e3 * BAND_K:.0f} mK)")
+    if trade:
+        out.append("\n\nTrade-offs the goals do not score, for the record: " + "; ".join(trade)
+                   + ".")
+    return "".join(out)
 
 
 # (goal, value, target, bound-limited best or None, verdict)

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tecctl.control.build import build_controller
-from tecctl.control.controllers import Controller, PidController
+from tecctl.control.controllers import Controller, Gains, PidController
 from tecctl.control.hybrid import (
     CONSTANTS_CHOSEN_ON,
     PAPER_TRAJECTORY,
@@ -41,6 +41,7 @@ from tecctl.control.hybrid import (
     HybridController,
     ReferenceModel,
     SurrogateRateModel,
+    blend_weights,
 )
 from tecctl.control.loop import LoopResult, run_closed_loop
 from tecctl.control.metrics import BAND_K
@@ -146,6 +147,14 @@ def judged(res: LoopResult, scen: Scenario) -> dict[str, Any]:
         out["recovery"] = max(recs) if not any(map(math.isnan, recs)) else math.nan
         out["recovery_hold_min"] = min(holds)
     return out
+
+
+def saturation(res: LoopResult) -> dict[str, float]:
+    """How long the current sat at the output limit (within 1 mA), and its largest |u|."""
+    limit = Gains().limit_a
+    at_limit = np.abs(res.current) >= limit - 1e-3
+    dt = float(np.median(np.diff(res.t))) if len(res.t) > 1 else 0.0
+    return {"u_max_a": float(np.max(np.abs(res.current))), "u_limit_s": float(at_limit.sum() * dt)}
 
 
 def sv(v: float, unit: str = "") -> str:
@@ -254,7 +263,7 @@ def main() -> None:
             wall = time.perf_counter() - t0
             runs[name] = res
             results[scen_name][name] = {**res.metrics, **res.timing(), **judged(res, scen),
-                                        "wall_s": wall}
+                                        **saturation(res), "wall_s": wall}
             print(f"{scen_name:12s} {name:14s} " + " ".join(
                 f"{k}={v:.2f}" for k, v in res.metrics.items() if isinstance(v, float)), flush=True)
         plot_runs(runs, f"{scen.name}: {scen.description}", out / f"control_{scen_name}.png")
@@ -448,14 +457,17 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
     L.append("\nFigures: `control_step.png`, `control_tracking.png`, `control_disturbance.png` "
              "(temperature, tracking error, current, steady-state zoom, as the paper's Figs. 5-7).")
     L.append("\n## Where ours differ from the paper, and why\n")
-    L.append(discussion(results, ablation, names, scens["step"]))
+    L.append(discussion(results, ablation, names, scens["step"], scens["disturbance"]))
     path.write_text("\n".join(L) + "\n")
 
 
 def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[str],
-               step: Scenario) -> str:
-    """The differences from the paper, with every figure taken from this run."""
+               step: Scenario, dist: Scenario) -> str:
+    """The differences from the paper, with every figure taken from this run, the paper's
+    tables or the code's constants."""
     st, tr, di = results["step"], results["tracking"], results["disturbance"]
+    a_fb_small = blend_weights(0.0)[1]
+    limit = Gains().limit_a
     out: list[str] = []
     if {"pid", "pinn+pid"} <= set(names):
         p, h = st["pid"], st["pinn+pid"]
@@ -469,10 +481,11 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
             f"its disturbance peak {f(di['pinn+pid']['peak_dev_mk'])} against "
             f"{f(di['pid']['peak_dev_mk'])} mK. With the desired rate set to the trajectory's "
             "slope only, the feedforward supplies the surrogate's holding current, and at small "
-            "error the blend gives the PID only 20 % authority (a_fb = 0.2): any bias in that "
-            f"holding current is corrected by a fifth of a slow (Ki = {PAPER_KI:g}) integrator, and a "
-            "disturbance the surrogate does not know (the injected current is in the readback but "
-            "its heat is not yet in T) meets the same 20 %. The paper's figures imply a "
+            f"error the blend gives the PID only {100 * a_fb_small:.0f} % authority (a_fb = "
+            f"{a_fb_small:g}): any bias in that holding current is corrected by that share of a "
+            f"slow (Ki = {PAPER_KI:g}) integrator, and a disturbance the surrogate does not know "
+            "(the injected current is in the readback but its heat is not yet in T) meets the "
+            f"same {100 * a_fb_small:.0f} %. The paper's figures imply a "
             "feedforward that is nearly exact; ours is the fitted surrogate's.")
     if {"pid", "pinn+pid+pull"} <= set(names) and ablation:
         rows = list(ablation.items())
@@ -492,26 +505,41 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
             f"{step.duration - step.setpoints[1][0]:.0f} s after the "
             "step), dominated by its slow integral (Kp/Ki ≈ "
             f"{PAPER_KP / PAPER_KI:.0f} s); the paper's 60 s record would "
-            "not judge it. The 2 % band is the fairer comparison with the paper's 18.3 s.")
-    if "pid" in names and "pinn+pid+pull" in names:
+            "not judge it. The 2 % band is the fairer comparison with the paper's "
+            f"{PAPER_T4['step']['pid'][1]:g} s.")
+    hybrids = [h for h in ("pinn+pid", "pinn+pid+pull") if h in names]
+    if "pid" in names and hybrids:
+        def traj(c: dict[str, float]) -> str:
+            return f"τ = {c['tau_s']:g} s, ≤ {c['max_rate_ks']:g} K/s"
+        shapes = (traj(PULL_DEFAULTS) if traj(PAPER_TRAJECTORY) == traj(PULL_DEFAULTS) else
+                  f"the paper's hybrids {traj(PAPER_TRAJECTORY)}, `+pull` {traj(PULL_DEFAULTS)}")
         out.append(
             f"- **RMSE of a setpoint step is dominated by the step itself.** The fixed PID "
-            f"saturates at +1.5 A (step RMSE {f(st['pid']['rmse_mk'])} mK); the hybrids follow a "
-            f"shaped trajectory (τ = {PULL_DEFAULTS['tau_s']:g} s, ≤ "
-            f"{PULL_DEFAULTS['max_rate_ks']:g} K/s) that cannot be much faster "
-            f"({f(st['pinn+pid+pull']['rmse_mk'])} mK for `pinn+pid+pull`), so step and tracking "
-            "RMSE stay near the PID's instead of the paper's −69 %.")
-    if "pid" in names:
+            f"sits at the ±{limit:g} A limit for {f(st['pid']['u_limit_s'])} s of the step "
+            f"(step RMSE {f(st['pid']['rmse_mk'])} mK); the hybrids follow a shaped trajectory "
+            f"({shapes}) that cannot be much faster: "
+            + "; ".join(f"`{h}` step RMSE {f(st[h]['rmse_mk'])} mK "
+                        f"({pct(st[h]['rmse_mk'], st['pid']['rmse_mk'])}), tracking "
+                        f"{pct(tr[h]['rmse_mk'], tr['pid']['rmse_mk'])}" for h in hybrids)
+            + f" against the fixed PID, where the paper has "
+            f"{PAPER_HEADLINES['tracking_rmse']:+.0f} % on tracking.")
+    if "pid" in names and dist.disturbances:
+        pulses = ", ".join(f"{d.amplitude:+g} A for {d.duration:g} s at t = {d.start:g} s"
+                           for d in dist.disturbances)
         out.append(
-            f"- **Disturbance magnitudes.** A 1 s, ±0.4 A rectangular pulse (our documented "
-            f"choice; the paper gives no shape) moves our cold node by "
-            f"{f(di['pid']['peak_dev_mk'])} mK under the PID, not 6.8 mK: the paper's figure "
+            f"- **Disturbance magnitudes.** Rectangular current pulses ({pulses}; our documented "
+            f"choice, the paper gives no shape) move our cold node by "
+            f"{f(di['pid']['peak_dev_mk'])} mK under the PID, not "
+            f"{PAPER_T4['disturbance']['pid'][0]:g} mK: the paper's figure "
             "implies a much smaller or shorter injection. The ratios between controllers are "
             "the comparable quantity.")
     if {"pid", "is-pid"} <= set(names):
         out.append(
             f"- **IS-PID against PID** (step SS err {f(st['is-pid']['ss_error_mk'], 2)} vs "
-            f"{f(st['pid']['ss_error_mk'], 2)} mK; the paper has IS-PID 20-25 % better): with "
+            f"{f(st['pid']['ss_error_mk'], 2)} mK; the paper has IS-PID's step SS error "
+            f"{pct(PAPER_T4['step']['is-pid'][0], PAPER_T4['step']['pid'][0])} and its settling "
+            f"{pct(PAPER_T4['step']['is-pid'][1], PAPER_T4['step']['pid'][1])} against its "
+            "PID): with "
             "bumpless starts the plain PID never winds up, so separating the integrator only "
             "delays it.")
     if {"nn+pid", "pinn+pid"} <= set(names):

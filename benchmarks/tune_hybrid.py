@@ -2,7 +2,7 @@
 
     python benchmarks/tune_hybrid.py [--modules SN1001,SN1002,SN1003,SN1004] [--budget 100%]
                                      [--models TEMPLATE] [--out DIR] [--copy-to benchmarks/reports]
-                                     [--fast]
+                                     [--fast] [--report-only]
 
 The paper gives the hybrid's blend and PID but not the setpoint trajectory whose slope the
 feedforward realises, and tecctl's ``+pull`` hybrid adds a pull onto that trajectory. Those are
@@ -19,7 +19,9 @@ same module:
 are then copied into hybrid.py by hand, and the report says which values hybrid.py holds, so a
 drift between the two shows. ``--models TEMPLATE`` reuses fitted PINNs (``{serial}`` in the
 path), ``--fast`` runs one module on a 5 % budget, 20 epochs, two grid points and short records (for the
-test suite).
+test suite). A budget below the default 100 % (to fit the run into the time at hand) is printed in the
+report's header as a reduction. ``--report-only`` rebuilds ``tune_hybrid.md`` from ``OUT/tune_hybrid.json``
+against the constants hybrid.py holds now (after the winners are copied in).
 """
 
 from __future__ import annotations
@@ -95,9 +97,18 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("reports/tune_hybrid"))
     ap.add_argument("--copy-to", type=Path, default=None)
     ap.add_argument("--fast", action="store_true")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rebuild the report from OUT/tune_hybrid.json (hybrid.py's constants now)")
     args = ap.parse_args()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.report_only:
+        result = json.loads((out / "tune_hybrid.json").read_text())
+        result["in_hybrid_py"] = {"paper": PAPER_TRAJECTORY, "pull": PULL_DEFAULTS}
+        result["chosen_on"] = CONSTANTS_CHOSEN_ON
+        (out / "tune_hybrid.json").write_text(json.dumps(result, indent=2, default=str))
+        finish(out, result, args.copy_to)
+        return
     modules = [m.strip() for m in args.modules.split(",") if m.strip()]
     paper_grid, pull_grid = PAPER_GRID, PULL_GRID
     step, dist = load_scenario("step"), load_scenario("disturbance")
@@ -113,6 +124,7 @@ def main() -> None:
                 else fit_pinn(serial, args.budget, out, args.fast))
         models[serial] = load_predictor(path)
     fit_s = time.perf_counter() - t0
+    fit_r2 = {s: models[s].meta.get("metrics", {}).get("r2", math.nan) for s in modules}
 
     refs = {s: (run_one(PidController(), s, step), run_one(PidController(), s, dist))
             for s in modules}
@@ -138,27 +150,53 @@ def main() -> None:
             rows[kind].append({"point": point, "cost": cost, "modules": per_module})
             print(f"{kind:5s} {point} cost={cost:.3f}", flush=True)
     best = {k: min(v, key=lambda r: r["cost"])["point"] for k, v in rows.items()}
-    result = {"modules": modules, "budget": args.budget, "fast": args.fast, "fit_s": fit_s,
+    result = {"command": command_as_run(), "modules": modules, "budget": args.budget,
+              "fast": args.fast, "fit_s": fit_s, "fit_r2": fit_r2,
+              "models": args.models, "step_s": step.duration, "disturbance_s": dist.duration,
               "pid": {s: {"step": r[0], "disturbance": r[1]} for s, r in refs.items()},
               "rows": rows, "best": best,
               "in_hybrid_py": {"paper": PAPER_TRAJECTORY, "pull": PULL_DEFAULTS},
               "chosen_on": CONSTANTS_CHOSEN_ON}
     (out / "tune_hybrid.json").write_text(json.dumps(result, indent=2, default=str))
-    write_report(out / "tune_hybrid.md", result, step, dist)
-    if args.copy_to is not None:
-        args.copy_to.mkdir(parents=True, exist_ok=True)
-        shutil.copy(out / "tune_hybrid.md", args.copy_to / "tune_hybrid.md")
+    finish(out, result, args.copy_to)
+
+
+def command_as_run() -> str:
+    """The command line as run, less where it wrote."""
+    argv, shown = sys.argv[1:], []
+    while argv:
+        a = argv.pop(0)
+        if a in ("--out", "--copy-to"):
+            argv = argv[1:]
+        elif not a.startswith(("--out=", "--copy-to=")):
+            shown.append(a)
+    return " ".join(["python benchmarks/tune_hybrid.py", *shown])
+
+
+def finish(out: Path, result: dict[str, Any], copy_to: Path | None) -> None:
+    write_report(out / "tune_hybrid.md", result)
+    if copy_to is not None:
+        copy_to.mkdir(parents=True, exist_ok=True)
+        shutil.copy(out / "tune_hybrid.md", copy_to / "tune_hybrid.md")
+        shutil.copy(out / "tune_hybrid.json", copy_to / "tune_hybrid.json")
     print(f"report: {out / 'tune_hybrid.md'}")
 
 
-def write_report(path: Path, result: dict[str, Any], step: Scenario, dist: Scenario) -> None:
+def write_report(path: Path, result: dict[str, Any]) -> None:
     mods = result["modules"]
+    budget = result["budget"]
+    reduced = "" if result["fast"] or budget == "100%" else (
+        " (**reduced** from the script's default 100 % so the run fits the time at hand; the "
+        "reports' surrogates are fitted on 100 %)")
+    fitted = (f"the PINNs of `{result['models']}`" if result.get("models") else
+              f"a PINN fitted per module on a {budget} budget{reduced} of the `calibration` sweep "
+              "(validation R² " + ", ".join(f"{m} {r2:.4f}" for m, r2 in
+                                            result["fit_r2"].items()) + ")")
     L = ["# Tuning the hybrids' free constants (tuning modules only)\n",
-         f"Generated by `python benchmarks/tune_hybrid.py{' --fast' if result['fast'] else ''}` — "
+         f"Generated by `{result['command']}` — "
          f"preset `paper`, tuning modules {', '.join(mods)} (the reports evaluate SN0001-SN0003, "
-         f"never these), a PINN fitted per module on a {result['budget']} budget of the "
-         f"`calibration` sweep; step record {step.duration:.0f} s, disturbance record "
-         f"{dist.duration:.0f} s, sensor-noise seed 0. Cost per module: SS err, 2 % settling and "
+         f"never these), {fitted}; step record {result['step_s']:.0f} s, disturbance record "
+         f"{result['disturbance_s']:.0f} s, sensor-noise seed 0. Cost per module: SS err, 2 % settling and "
          "disturbance peak, each divided by the fixed PID's on that module, summed; the table "
          "gives the mean over the modules (lower is better).\n"]
     for kind, title in (("paper", "The paper's hybrid (`pinn+pid`): setpoint trajectory"),
@@ -187,7 +225,7 @@ def write_report(path: Path, result: dict[str, Any], step: Scenario, dist: Scena
         s, d = result["pid"][m]["step"], result["pid"][m]["disturbance"]
         L.append(f"| {m} | {s['ss_error_mk']:.2f} | {s['settling_2pct_s']:.1f} | "
                  f"{d['peak_dev_mk']:.0f} |")
-    L.append(f"\nFits: {result['fit_s']:.0f} s wall.")
+    L.append(f"\nFits: {result['fit_s']:.0f} s wall (nice 19 on a shared machine).")
     path.write_text("\n".join(L) + "\n")
 
 
