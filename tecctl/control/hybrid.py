@@ -340,10 +340,13 @@ PAPER_TRAJECTORY: dict[str, float] = {"tau_s": 0.25, "max_rate_ks": 4.0}
 #: the trajectory and pull of ``<variant>+pid+pull`` (and the estimator-fed hybrids)
 PULL_DEFAULTS: dict[str, float] = {"tau_s": 0.25, "max_rate_ks": 4.0, "tau_track_s": 0.07,
                                    "tau_int_s": 2.0}
-#: where the two sets above were chosen; the reports print it. ``benchmarks/tune_hybrid.py``
-#: chooses them on SN1001-SN1004 (modules no report evaluates); until its winners are copied in
-#: here, these are the original design's values, chosen on SN0001 with the full-budget PINN.
-CONSTANTS_CHOSEN_ON = "SN0001 (the original design's grid; not yet re-tuned on SN1001-SN1004)"
+#: where the two sets above were chosen; the reports print it. Both are the winners of
+#: ``benchmarks/tune_hybrid.py`` (benchmarks/reports/tune_hybrid.md) on modules no report
+#: evaluates; a reduced run (two of its four tuning modules, 10 % PINNs), and both winners lie on
+#: the grid's edge. They equal the original design's values (chosen on SN0001).
+CONSTANTS_CHOSEN_ON = ("SN1001-SN1002 (preset paper), by `benchmarks/tune_hybrid.py --modules "
+                       "SN1001,SN1002 --budget 10%`: a PINN per module on a 10 % budget, "
+                       "3-point trajectory grid, 6-point pull grid, cost against the fixed PID")
 
 
 class HybridController(Controller):
