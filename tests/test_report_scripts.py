@@ -92,6 +92,26 @@ def test_tune_hybrid_script(tmp_path: Path) -> None:
     assert len(_table_headers(text)) == 3
 
 
+def test_hybrid_constants_are_the_committed_tuning_winners() -> None:
+    """hybrid.py ships what the committed tune_hybrid run chose, on modules no report evaluates,
+    and says so: a re-tune that is not copied in (or a hand edit) fails here."""
+    import json
+
+    from tecctl.control.hybrid import CONSTANTS_CHOSEN_ON, PAPER_TRAJECTORY, PULL_DEFAULTS
+
+    tuned = json.loads((REPORTS / "tune_hybrid.json").read_text())
+    assert not tuned["fast"]
+    assert tuned["best"] == {"paper": PAPER_TRAJECTORY, "pull": PULL_DEFAULTS}
+    evaluated = {"SN0001", "SN0002", "SN0003"}
+    assert tuned["modules"] and not evaluated & set(tuned["modules"])
+    assert tuned["modules"][0] in CONSTANTS_CHOSEN_ON and tuned["modules"][-1] in CONSTANTS_CHOSEN_ON
+    assert not any(s in CONSTANTS_CHOSEN_ON for s in evaluated)
+    budgets = set(tuned["fit_budget"].values())
+    assert all(b in CONSTANTS_CHOSEN_ON for b in budgets)
+    md = (REPORTS / "tune_hybrid.md").read_text()
+    assert md.count("(the same).") == 2 and CONSTANTS_CHOSEN_ON in md
+
+
 def test_no_report_script_prints_a_hard_coded_result() -> None:
     """Prose figures come from the run: no report script writes a literal measurement such as
     '≈ 1850 rows', 'load average 6–8' or '0.00552' inside its report text."""
