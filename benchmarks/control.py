@@ -515,8 +515,9 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
                   f"the paper's hybrids {traj(PAPER_TRAJECTORY)}, `+pull` {traj(PULL_DEFAULTS)}")
         out.append(
             f"- **RMSE of a setpoint step is dominated by the step itself.** The fixed PID "
-            f"sits at the ±{limit:g} A limit for {f(st['pid']['u_limit_s'])} s of the step "
-            f"(step RMSE {f(st['pid']['rmse_mk'])} mK); the hybrids follow a shaped trajectory "
+            f"peaks at {f(st['pid']['u_max_a'], 2)} A on the step (at the ±{limit:g} A limit for "
+            f"{f(st['pid']['u_limit_s'], 2)} s; step RMSE {f(st['pid']['rmse_mk'])} mK); the "
+            "hybrids follow a shaped trajectory "
             f"({shapes}) that cannot be much faster: "
             + "; ".join(f"`{h}` step RMSE {f(st[h]['rmse_mk'])} mK "
                         f"({pct(st[h]['rmse_mk'], st['pid']['rmse_mk'])}), tracking "
