@@ -326,11 +326,12 @@ def not_met_prose(runs: dict[Any, Any], bounds: dict[str, Any], summary: dict[st
         return (bounds.get(preset, {}).get("step") or {}).get("bracket") or {}
 
     out = []
-    hard_no = [name for rows in summary.values() for name, _, _, _, v in rows
-               if v.startswith("NO") and "physically impossible" not in v]
-    out.append("\nEvery NO above is a goal that the bound alone already misses: no controller can "
-               "meet it on this plant." if not hard_no else
-               "\nNot every NO above is physically impossible: " + "; ".join(hard_no) + ".")
+    no = [(name, v) for rows in summary.values() for name, _, _, _, v in rows if v.startswith("NO")]
+    hard_no = [name for name, v in no if "physically impossible" not in v]
+    if no:
+        out.append("\nEvery NO above is a goal that the bound alone already misses: no controller "
+                   "can meet it on this plant." if not hard_no else
+                   "\nNot every NO above is physically impossible: " + "; ".join(hard_no) + ".")
     pa, pb = bracket("paper"), bracket("butterfly")
     at_paper = g("paper", "step", "autotuned-pid", "settling_s")
     if pa and at_paper is not None:
