@@ -44,6 +44,7 @@ import numpy as np
 from tecctl.log import load_log
 from tecctl.plant.onenode import calibrate_onenode
 from tecctl.surrogate.efficient import fit_efficient
+from tecctl.surrogate.efficient_fit import MAX_CENTERS
 from tecctl.surrogate.features import (
     Dataset,
     Normaliser,
@@ -502,8 +503,9 @@ def main() -> None:
       "third-order linear plant is ARX(3), whose regressors are exactly the paper's lagged "
       "inputs; adding the Joule term u² gives 8 coefficients (ridge, λ by GCV). A kernel-ridge "
       "correction (RBF on the z-scored T, T_lag1, T_lag2, u, u_lag1, u_lag2; length scale and λ "
-      "by closed-form leave-one-out on the budget; subset of regressors on 600 seeded centres "
-      "above 600 rows) fits what the ARX part leaves. Closed form (see the fit-time table).")
+      f"by closed-form leave-one-out on the budget; subset of regressors on {MAX_CENTERS} seeded "
+      f"centres above {MAX_CENTERS} rows) fits what the ARX part leaves. Closed form (see the "
+      "fit-time table).")
     w("- **grey-box** (\"3 %\" for it): the same fraction of the sweep, but as contiguous run "
       "prefixes of raw 0.1 s samples (output-error identification needs trajectories, not "
       f"isolated rows), against the surrogates' {int(table[methods[0]]['3%']['n'])} isolated "
