@@ -9,6 +9,17 @@ measurements of :mod:`tecctl.acceptance.physical`, and a window per measurement 
 ``mean ± max(K_SD sd, REL_FLOOR |mean|, ABS_FLOOR)``; writes ``profiles/acceptance/<family>.toml``
 and the generic ``profiles/acceptance/default.toml`` (every family's window, joined and widened
 by WIDEN, so that it holds every healthy module of every family). ~4 s per module per core.
+
+Beside the boxes, each family's spec gets a ``[combined.<group>]`` table per group of GROUPS
+(:mod:`tecctl.acceptance.combined`): the golden modules' mean and sample covariance of the
+group's measurements (in log space where the spread is multiplicative) and a Hotelling T² limit
+for one new module at a false-reject probability of FALSE_REJECT / len(GROUPS) each (Bonferroni:
+at most FALSE_REJECT per healthy module over the combined checks together). The groups are
+chosen from the physics (what a defect of one part of the package moves together), not fitted
+to the modules any benchmark judges. The generic spec has none: a covariance across families is
+no population. The limit is the F quantile for n golden modules; the covariance's diagonal also
+carries the measurement scatter each box's floor stands for (floor half-width / K_SD), since the
+golden sweeps share one profile and noise seed.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tecctl.acceptance.combined import CombinedCheck, golden_check
 from tecctl.acceptance.physical import MEASUREMENTS
 from tecctl.plant.foreign import FAMILIES
 
@@ -32,6 +44,21 @@ REL_FLOOR = 0.05
 ABS_FLOOR = {"sensor_offset_k": 0.1, "rest_tc_c": 0.2, "time_constant_s": 0.05,
              "sink_time_constant_s": 0.1}
 WIDEN = 1.25
+#: per healthy module, the false-reject probability the combined checks share (Bonferroni)
+FALSE_REJECT = 1e-3
+#: group -> (measurements, log space?) of the combined checks, each a set that one part of the
+#: package moves together. hot_side: the Joule heat R I² reaches the sink through the hot side's
+#: path to the ambient, which sets the sink's Joule gain (∝ R × that path's resistance) and its
+#: time constant (∝ heat capacity × resistance); R is in the group so that the healthy spread
+#: of R, which moves the gain, is not mistaken for a weak sink. cold_side: the object's Joule
+#: gain (∝ R × the cold side's thermal resistance, through the bond) with R for the same
+#: reason, and the sensor's apparent offset, which is the laser load's drop across the bond.
+GROUPS: dict[str, tuple[list[str], list[bool]]] = {
+    "hot_side": (["tec_resistance_ohm", "sink_joule_gain_k_per_a2", "sink_time_constant_s"],
+                 [True, True, True]),
+    "cold_side": (["tec_resistance_ohm", "joule_gain_k_per_a2", "sensor_offset_k"],
+                  [True, True, False]),
+}
 FIT_TABLE = """[fit]
 # a fit that does not validate is "model-unidentified" (exit 6), not a rejected module
 min_validation_r2 = 0.95
@@ -67,12 +94,52 @@ def window(values: list[float], key: str) -> tuple[float, float]:
     return mean - half, mean + half
 
 
-def toml_spec(name: str, description: str, windows: dict[str, tuple[float, float]]) -> str:
+def _floats(values: tuple[float, ...]) -> str:
+    return "[" + ", ".join(f"{v:.10g}" for v in values) + "]"
+
+
+def combined_table(group: str, check: CombinedCheck) -> list[str]:
+    n = check.golden_modules
+    return [f"[combined.{group}]",
+            f"# Hotelling T² against the golden mean and covariance; the limit: one new module "
+            f"of the same normal population at a false-reject probability of "
+            f"{check.false_reject:.3g} (F({len(check.measurements)}, {n} - "
+            f"{len(check.measurements)}) quantile)",
+            "measurements = [" + ", ".join(f'"{k}"' for k in check.measurements) + "]",
+            "log = [" + ", ".join("true" if b else "false" for b in check.log) + "]",
+            f"mean = {_floats(check.mean)}",
+            "covariance = [" + ", ".join(_floats(r) for r in check.covariance) + "]",
+            f"max_t2 = {check.max_t2:.10g}", f"golden_modules = {n}",
+            f"false_reject = {check.false_reject:.6g}", ""]
+
+
+def toml_spec(name: str, description: str, windows: dict[str, tuple[float, float]],
+              combined: dict[str, CombinedCheck] | None = None) -> str:
     lines = [f"# written by benchmarks/acceptance_spec.py: {description}", f'name = "{name}"',
              f'description = "{description}"', "", FIT_TABLE,
              "[physical]", "# measurement = [low, high] (tecctl.acceptance.physical)"]
     lines += [f"{k} = [{lo:.6g}, {hi:.6g}]" for k, (lo, hi) in windows.items()]
-    return "\n".join([*lines, "", LOOP_TABLE])
+    lines.append("")
+    for group, check in (combined or {}).items():
+        lines += combined_table(group, check)
+    return "\n".join([*lines, LOOP_TABLE])
+
+
+def combined_checks(values: list[dict[str, float | None]]) -> dict[str, CombinedCheck]:
+    """Each group of GROUPS whose measurements every golden module has (positive where in log
+    space), from those golden modules' ``values``."""
+    out = {}
+    for group, (keys, log) in GROUPS.items():
+        ok = all(v[k] is not None and math.isfinite(float(v[k] or 0.0)) and
+                 (not lg or float(v[k] or 0.0) > 0) for v in values
+                 for k, lg in zip(keys, log, strict=True))
+        if ok:
+            # the scatter each box's floor stands for (half-width / K_SD) as a measurement sd
+            scatter = {k: max(REL_FLOOR * abs(float(np.mean([float(v[k] or 0.0)
+                                                             for v in values]))),
+                              ABS_FLOOR.get(k, 0.0)) / K_SD for k in keys}
+            out[group] = golden_check(values, keys, log, FALSE_REJECT / len(GROUPS), scatter)
+    return out
 
 
 def main() -> None:
@@ -99,10 +166,13 @@ def main() -> None:
             windows[key] = window([float(v) for v in vals if v is not None], key)
             lo, hi = joined.get(key, windows[key])
             joined[key] = (min(lo, windows[key][0]), max(hi, windows[key][1]))
+        combined = combined_checks([measured[fam, s] for s in serials])
         desc = (f"{fam}: golden modules {serials[0]}-{serials[-1]}, mean ± max({K_SD:g} sd, "
-                f"{100 * REL_FLOOR:g} %)")
-        (args.out / f"{fam}.toml").write_text(toml_spec(fam, desc, windows))
-        print(f"{fam}: {len(windows)} windows -> {args.out / f'{fam}.toml'}")
+                f"{100 * REL_FLOOR:g} %); Hotelling T² of {', '.join(combined) or 'no group'} "
+                f"at {FALSE_REJECT:g} false rejects per module")
+        (args.out / f"{fam}.toml").write_text(toml_spec(fam, desc, windows, combined))
+        print(f"{fam}: {len(windows)} windows, {len(combined)} combined -> "
+              f"{args.out / f'{fam}.toml'}")
     generic = {k: (lo - (WIDEN - 1) * (hi - lo) / 2, hi + (WIDEN - 1) * (hi - lo) / 2)
                for k, (lo, hi) in joined.items()}
     every = {"paper", "butterfly", *FAMILIES}

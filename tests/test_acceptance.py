@@ -7,6 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tecctl.acceptance import evaluate, load_spec, verdict_of
@@ -244,3 +245,148 @@ def test_the_shipped_default_holds_every_family_window() -> None:
             d_lo, d_hi = default[key]
             assert d_lo is not None and d_hi is not None and lo is not None and hi is not None
             assert d_lo <= lo and hi <= d_hi, (fam, key)
+
+
+# --- combined checks (tecctl.acceptance.combined) ------------------------------------------
+
+COMBINED = """name = "c"
+[physical]
+tec_resistance_ohm = [0.5, 2.0]
+[combined.hot_side]
+measurements = ["tec_resistance_ohm", "sink_joule_gain_k_per_a2"]
+log = [true, true]
+mean = [0.0, 0.3]
+covariance = [[0.0025, 0.002], [0.002, 0.004]]
+max_t2 = 30.0
+{extra}
+"""
+
+
+def _measured_from(check: object, z: list[float]) -> dict[str, float]:
+    """The measurements at transformed coordinates ``z`` of ``check``'s group (exp where log)."""
+    return {k: (float(np.exp(v)) if lg else float(v))
+            for k, lg, v in zip(check.measurements, check.log, z, strict=True)}  # type: ignore[attr-defined]
+
+
+def test_the_t2_limit_holds_its_stated_false_reject_rate() -> None:
+    """Seeded Monte Carlo, independent of the spec script: n golden draws and one new draw from
+    the same normal population exceed the limit at the stated rate (here 5 %, to count it)."""
+    from tecctl.acceptance.combined import t2_limit
+
+    rng = np.random.default_rng(7)
+    n, p, trials, rate = 10, 3, 20000, 0.05
+    mix = np.array([[1.0, 0.0, 0.0], [0.8, 0.6, 0.0], [-0.3, 0.2, 0.9]])  # correlated
+    golden = rng.standard_normal((trials, n, p)) @ mix.T
+    new = rng.standard_normal((trials, p)) @ mix.T
+    mean = golden.mean(axis=1)
+    dev = golden - mean[:, None, :]
+    cov = np.einsum("tni,tnj->tij", dev, dev) / (n - 1)
+    d = new - mean
+    t2 = np.einsum("ti,ti->t", d, np.linalg.solve(cov, d[..., None])[..., 0])
+    exceeded = float(np.mean(t2 > t2_limit(p, n, rate)))
+    assert exceeded == pytest.approx(rate, abs=4 * np.sqrt(rate * (1 - rate) / trials))
+    # a wrong formula (the known-covariance chi-square limit) would exceed far more often
+    from scipy import stats
+
+    assert np.mean(t2 > stats.chi2.ppf(1 - rate, p)) > 2 * rate
+
+
+def test_combined_check_rejects_an_outlier_that_every_box_passes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """On the shipped paper spec: a module moved along the hot side's least-varying healthy
+    direction (R and the sink's Joule gain against each other), to 1.5 times the T² limit,
+    stays inside every box yet is rejected on ``combined[hot_side]``; the T² is recomputed
+    here from the spec's numbers."""
+    import tecctl.acceptance.physical as physical
+
+    spec = load_spec("paper")
+    hot = spec.combined["hot_side"]
+    cov, mean = np.asarray(hot.covariance), np.asarray(hot.mean)
+    eigval, eigvec = np.linalg.eigh(cov)
+    step = eigvec[:, 0] * np.sqrt(1.5 * hot.max_t2 * eigval[0])  # T² = 1.5 max_t2 along it
+    measured = {k: 0.5 * (lo + hi) for k, (lo, hi) in spec.physical.items()}  # type: ignore[operator]
+    measured.update(_measured_from(hot, list(mean + step)))
+    for k, (lo, hi) in spec.physical.items():
+        assert lo <= measured[k] <= hi, (k, measured[k], lo, hi)  # type: ignore[operator]
+    d = np.array([np.log(measured[k]) if lg else measured[k]
+                  for k, lg in zip(hot.measurements, hot.log, strict=True)]) - mean
+    expected = float(d @ np.linalg.inv(cov) @ d)
+    assert expected == pytest.approx(1.5 * hot.max_t2)
+    monkeypatch.setattr(physical, "measure", lambda sweep: dict(measured))
+    acc = evaluate(spec, {}, None, "SN0001", sweep=object())
+    assert acc["verdict"] == "reject" and acc["failed"] == ["combined[hot_side]"]
+    entry = next(c for c in acc["checks"] if c["check"] == "combined[hot_side]")
+    assert entry["value"] == pytest.approx(expected) and entry["limit"] == hot.max_t2
+    # the same module at the golden mean of every group: every check passes, none rejects
+    for check in spec.combined.values():
+        measured.update(_measured_from(check, list(check.mean)))
+    acc = evaluate(spec, {}, None, "SN0001", sweep=object())
+    assert not acc["failed"] and acc["verdict"] == "model-unidentified"
+
+
+def test_a_healthy_module_passes_the_combined_checks(butterfly_sweeps: dict,
+                                                      tmp_path: Path) -> None:
+    """A healthy butterfly module that is not a golden one (SN0002) passes every combined
+    check of its family spec, measured on its own simulated sweep."""
+    spec = load_spec("butterfly")
+    acc = evaluate(spec, {}, tmp_path, "SN0002", sweep=butterfly_sweeps[None])
+    combined = [c for c in acc["checks"] if c["check"].startswith("combined[")]
+    assert {c["check"] for c in combined} == {f"combined[{g}]" for g in spec.combined}
+    assert all(c["status"] == "pass" for c in combined), combined
+
+
+def test_combined_spec_parsing(tmp_path: Path) -> None:
+    p = tmp_path / "c.toml"
+    p.write_text(COMBINED.format(extra="golden_modules = 10\nfalse_reject = 5e-4"))
+    spec = load_spec(p)
+    hot = spec.combined["hot_side"]
+    assert hot.measurements == ("tec_resistance_ohm", "sink_joule_gain_k_per_a2")
+    assert hot.max_t2 == 30.0 and hot.golden_modules == 10 and hot.false_reject == 5e-4
+    # the spec travels to fit_module as a dict: the round trip keeps the combined check
+    from tecctl.acceptance import AcceptanceSpec
+
+    assert AcceptanceSpec.from_dict(spec.to_dict()) == spec
+    # a missing measurement skips the check (never a pass); a log of a non-positive one too
+    assert hot.t2({"tec_resistance_ohm": 1.0}) is None
+    assert hot.t2({"tec_resistance_ohm": 1.0, "sink_joule_gain_k_per_a2": -0.1}) is None
+    acc = evaluate(spec, {}, None, None, sweep=None)
+    assert acc["verdict"] == "unchecked" and "combined[hot_side]" in acc["skipped"]
+    for extra, says in [("max_tt = 3", "unknown keys max_tt"),
+                        ("golden_modules = 2", "golden_modules must be an integer above 2"),
+                        ("false_reject = 1.5", "false_reject must be in")]:
+        p.write_text(COMBINED.format(extra=extra))
+        with pytest.raises(ConfigError, match=says):
+            load_spec(p)
+    base = COMBINED.format(extra="")
+    for old, new, says in [
+            ("[[0.0025, 0.002], [0.002, 0.004]]", "[[0.0025, 0.006], [0.006, 0.004]]",
+             "positive definite"),
+            ("[[0.0025, 0.002], [0.002, 0.004]]", "[[0.0025, 0.002], [0.001, 0.004]]",
+             "positive definite"),
+            ("mean = [0.0, 0.3]", "mean = [0.0]", "mean must be a list of 2"),
+            ('"sink_joule_gain_k_per_a2"]', '"sink_gain"]', "measurements must be distinct"),
+            ("log = [true, true]", "log = [true, 1]", "log must be a list of 2"),
+            ("max_t2 = 30.0", "max_t2 = -1", "max_t2 must be a positive"),
+            ("max_t2 = 30.0", "", "missing max_t2")]:
+        assert old in base
+        p.write_text(base.replace(old, new))
+        with pytest.raises(ConfigError, match=says):
+            load_spec(p)
+    p.write_text('name = "x"\ncombined = 3\n')
+    with pytest.raises(ConfigError, match="table of tables"):
+        load_spec(p)
+
+
+def test_every_family_spec_has_its_combined_checks() -> None:
+    """The family specs carry the hot- and cold-side T² checks from the golden modules at
+    the stated Bonferroni share of 1e-3; the generic spec carries none (no one population)."""
+    from tecctl.acceptance.combined import t2_limit
+    from tecctl.plant.foreign import FAMILIES
+
+    assert load_spec("default").combined == {}
+    for fam in ("paper", "butterfly", *FAMILIES):
+        combined = load_spec(fam).combined
+        assert set(combined) == {"hot_side", "cold_side"}, fam
+        for check in combined.values():
+            assert check.golden_modules == 10 and check.false_reject == pytest.approx(5e-4)
+            assert check.max_t2 == pytest.approx(t2_limit(len(check.measurements), 10, 5e-4))

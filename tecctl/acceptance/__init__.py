@@ -10,14 +10,17 @@ every healthy module of every family, and one per family written by
     greybox_validated = true      # the grey-box free run within 3x the sensor noise
     [physical]                    # model-independent measurements of the sweep, [low, high]
     tec_resistance_ohm = [0.6, 1.6]   # (tecctl.acceptance.physical.MEASUREMENTS)
+    [combined.hot_side]           # optional: a Hotelling T² over measurements that share a
+    measurements = [...]          # physical cause, against the golden mean and covariance
+    max_t2 = 99.2                 # (tecctl.acceptance.combined)
     [closed_loop]                 # optional: a closed-loop run on the module (a driver), else on
     controller = "pinn+pid"       # the validated model's plant; never on an unvalidated twin
     scenario = "step"
     max_settling_s = 10.0         # ±10 mK band
     max_overshoot_mk = 50.0       # optional
 
-Verdicts (:data:`VERDICTS`): ``reject`` when a check on the module failed (a physical window or
-the closed loop; named in ``failed``); else ``model-unidentified`` when no model validated (the
+Verdicts (:data:`VERDICTS`): ``reject`` when a check on the module failed (a physical window, a
+combined check ``combined[<name>]`` or the closed loop; named in ``failed``); else ``model-unidentified`` when no model validated (the
 module may be fine), or a model check could not run; else ``unchecked`` when no check ran at all; else ``pass``. A check whose
 input is missing is ``skipped`` and counts for nothing.
 """
@@ -32,6 +35,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from tecctl.acceptance.combined import CombinedCheck, parse_combined
 from tecctl.acceptance.physical import MEASUREMENTS
 from tecctl.errors import ConfigError
 
@@ -63,6 +67,8 @@ class AcceptanceSpec:
     #: measurement name -> (low, high); either may be None (one-sided)
     physical: dict[str, tuple[float | None, float | None]] = field(default_factory=dict)
     closed_loop: ClosedLoopCheck | None = None
+    #: group name -> its T² check (tecctl.acceptance.combined)
+    combined: dict[str, CombinedCheck] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -71,7 +77,8 @@ class AcceptanceSpec:
     def from_dict(cls, d: dict[str, Any]) -> AcceptanceSpec:
         loop = d.get("closed_loop")
         phys = {k: (v[0], v[1]) for k, v in (d.get("physical") or {}).items()}
-        return cls(**{**d, "physical": phys,
+        combined = {k: CombinedCheck.from_dict(v) for k, v in (d.get("combined") or {}).items()}
+        return cls(**{**d, "physical": phys, "combined": combined,
                       "closed_loop": ClosedLoopCheck(**loop) if loop else None})
 
 
@@ -140,7 +147,7 @@ def load_spec(name_or_path: str | Path | None = None) -> AcceptanceSpec:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"acceptance spec {source}: invalid TOML ({exc})") from None
-    unknown = set(data) - {"name", "description", "fit", "physical", "closed_loop"}
+    unknown = set(data) - {"name", "description", "fit", "physical", "combined", "closed_loop"}
     if unknown:
         raise ConfigError(f"acceptance spec {source}: unknown keys {', '.join(sorted(unknown))}")
     fit, phys = data.get("fit", {}), data.get("physical", {})
@@ -167,6 +174,7 @@ def load_spec(name_or_path: str | Path | None = None) -> AcceptanceSpec:
         max_greybox_rmse_mk=_number(fit, "max_greybox_rmse_mk", source),
         greybox_validated=validated,
         physical={k: _window(phys, k, f"acceptance spec {source}") for k in phys},
+        combined=parse_combined(data.get("combined", {}), source),
         closed_loop=None if loop is None else _parse_closed_loop(loop, source))
 
 
@@ -243,7 +251,7 @@ def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str |
     names), the physical measurements and the closed-loop metrics."""
     checks: list[dict[str, Any]] = []
     measured: dict[str, float | None] = {}
-    if spec.physical:
+    if spec.physical or spec.combined:
         if sweep is not None:
             from tecctl.acceptance.physical import measure
 
@@ -256,6 +264,15 @@ def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str |
                 checks.append(_skip(key, "in", list(window), why))
             else:
                 checks.append(_check(key, value, "in", list(window), MEASUREMENTS[key]))
+        for group, combo in spec.combined.items():
+            name, detail = f"combined[{group}]", "T² of " + ", ".join(combo.measurements)
+            t2 = combo.t2(measured)
+            if t2 is None:
+                why = ("no sweep given" if sweep is None else
+                       "a measurement of the group is missing or not positive")
+                checks.append(_skip(name, "<=", combo.max_t2, why))
+            else:
+                checks.append(_check(name, t2, "<=", combo.max_t2, detail))
     models = fit_summary.get("models", {})
     if spec.min_validation_r2 is not None:
         for v, r in models.items():
