@@ -46,18 +46,19 @@ ABS_FLOOR = {"sensor_offset_k": 0.1, "rest_tc_c": 0.2, "time_constant_s": 0.05,
 WIDEN = 1.25
 #: per healthy module, the false-reject probability the combined checks share (Bonferroni)
 FALSE_REJECT = 1e-3
-#: group -> (measurements, log space?) of the combined checks, each a set that one part of the
-#: package moves together. hot_side: the Joule heat R I² reaches the sink through the hot side's
-#: path to the ambient, which sets the sink's Joule gain (∝ R × that path's resistance) and its
-#: time constant (∝ heat capacity × resistance); R is in the group so that the healthy spread
-#: of R, which moves the gain, is not mistaken for a weak sink. cold_side: the object's Joule
-#: gain (∝ R × the cold side's thermal resistance, through the bond) with R for the same
-#: reason, and the sensor's apparent offset, which is the laser load's drop across the bond.
+#: group -> (measurements, log space?) of the combined checks, each a pair that one part of the
+#: package moves together, in log space (the module spread is multiplicative). hot_side: the
+#: Joule heat R I² reaches the sink sensor through the hot side's path to the ambient, so the
+#: sink's Joule gain is ∝ R × that path's thermal resistance; cold_side: the object's Joule gain
+#: is ∝ R × the cold side's resistance, through the bond. R is in each pair so that its healthy
+#: spread, which moves both gains, is not taken for a defect: the T² sees the gain per ohm. Pairs,
+#: not larger groups: each added measurement raises the F limit (p = 3 at n = 10: 9.98 against
+#: 7.5 in Mahalanobis units); the sink's time constant and the sensor offset, which the defects
+#: move less than the healthy spread does, were left to their boxes after a development set
+#: (SN8001-SN8003, weak-sink and weak-bond, never a module the bench judges).
 GROUPS: dict[str, tuple[list[str], list[bool]]] = {
-    "hot_side": (["tec_resistance_ohm", "sink_joule_gain_k_per_a2", "sink_time_constant_s"],
-                 [True, True, True]),
-    "cold_side": (["tec_resistance_ohm", "joule_gain_k_per_a2", "sensor_offset_k"],
-                  [True, True, False]),
+    "hot_side": (["tec_resistance_ohm", "sink_joule_gain_k_per_a2"], [True, True]),
+    "cold_side": (["tec_resistance_ohm", "joule_gain_k_per_a2"], [True, True]),
 }
 FIT_TABLE = """[fit]
 # a fit that does not validate is "model-unidentified" (exit 6), not a rejected module

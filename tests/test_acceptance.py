@@ -314,7 +314,9 @@ def test_combined_check_rejects_an_outlier_that_every_box_passes(
     assert expected == pytest.approx(1.5 * hot.max_t2)
     monkeypatch.setattr(physical, "measure", lambda sweep: dict(measured))
     acc = evaluate(spec, {}, None, "SN0001", sweep=object())
-    assert acc["verdict"] == "reject" and acc["failed"] == ["combined[hot_side]"]
+    # R is in both pairs, so the cold side may see it too; no box does
+    assert acc["verdict"] == "reject" and "combined[hot_side]" in acc["failed"]
+    assert all(f.startswith("combined[") for f in acc["failed"]), acc["failed"]
     entry = next(c for c in acc["checks"] if c["check"] == "combined[hot_side]")
     assert entry["value"] == pytest.approx(expected) and entry["limit"] == hot.max_t2
     # the same module at the golden mean of every group: every check passes, none rejects

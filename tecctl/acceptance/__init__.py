@@ -12,7 +12,7 @@ every healthy module of every family, and one per family written by
     tec_resistance_ohm = [0.6, 1.6]   # (tecctl.acceptance.physical.MEASUREMENTS)
     [combined.hot_side]           # optional: a Hotelling T² over measurements that share a
     measurements = [...]          # physical cause, against the golden mean and covariance
-    max_t2 = 99.2                 # (tecctl.acceptance.combined)
+    max_t2 = 56.3                 # (tecctl.acceptance.combined)
     [closed_loop]                 # optional: a closed-loop run on the module (a driver), else on
     controller = "pinn+pid"       # the validated model's plant; never on an unvalidated twin
     scenario = "step"

@@ -1,20 +1,20 @@
 """Combined checks: a Hotelling T² distance over a group of physical measurements that share a
 physical cause, against the golden modules' mean and covariance.
 
-A defect moves several measurements together (a weak heat sink raises the sink's Joule gain and
-its time constant; a weak cold-side bond moves the object's Joule gain against the TEC's
-resistance), and the healthy spread of a family is correlated (the sink's Joule gain scales with
-R): one box per measurement misses a defect that a distance in the group's own metric sees. A
-spec's ``[combined.<name>]`` table::
+A defect moves a measurement against the others it is physically tied to (a weak heat sink raises
+the sink's Joule gain, a weak cold-side bond the object's, each against the TEC's resistance),
+and a family's healthy spread is correlated (every Joule gain scales with R): one box per
+measurement misses a defect that a distance in the group's own metric sees. A spec's
+``[combined.<name>]`` table::
 
     [combined.hot_side]
-    measurements = ["tec_resistance_ohm", "sink_joule_gain_k_per_a2", "sink_time_constant_s"]
-    log = [true, true, true]       # per measurement: compared in log space (a multiplicative spread)
-    mean = [0.12, 0.25, 1.5]       # the golden modules' mean of the (log) values, shape (p,)
+    measurements = ["tec_resistance_ohm", "sink_joule_gain_k_per_a2"]
+    log = [true, true]             # per measurement: compared in log space (a multiplicative spread)
+    mean = [0.12, 0.25]            # the golden modules' mean of the (log) values, shape (p,)
     covariance = [[...], ...]      # their sample covariance (ddof 1), shape (p, p)
-    max_t2 = 99.2                  # the limit on T² = (x − mean)ᵀ covariance⁻¹ (x − mean)
+    max_t2 = 56.3                  # the limit on T² = (x − mean)ᵀ covariance⁻¹ (x − mean)
     golden_modules = 10            # n, what the limit was derived for (documentation)
-    false_reject = 3.3e-4          # the limit's false-reject probability per module (documentation)
+    false_reject = 5e-4            # the limit's false-reject probability per module (documentation)
 
 The limit (:func:`t2_limit`) is the prediction bound for one new module from the same normal
 population as n golden modules: ``n (n − p) T² / (p (n − 1) (n + 1))`` is F(p, n − p), so
