@@ -149,6 +149,38 @@ def margins(rows: list[dict[str, Any]]) -> list[str]:
     return [*out, ""]
 
 
+def combined_margins(rows: list[dict[str, Any]]) -> list[str]:
+    """Per family and defect: each combined check's T² over its limit, min–max over the modules
+    (above 1: rejected on it), from the same measurements as the tables above."""
+    from tecctl.acceptance import load_spec
+
+    fams = [f for f in dict.fromkeys(r["family"] for r in rows) if f in _builtin()]
+    groups = list(dict.fromkeys(g for f in fams for g in load_spec(f).combined))
+    if not groups:
+        return []
+    out = ["## The combined checks: T² over its limit", "",
+           "Hotelling T² of each group against the family's golden mean and covariance, divided "
+           "by the spec's `max_t2` (the limit at the stated false-reject probability; "
+           "`benchmarks/acceptance_spec.py`), min–max over the modules: above 1 the check "
+           "rejects.", "", "| family | defect | modules | " + " | ".join(groups) + " |",
+           "|---|---|---|" + "---|" * len(groups)]
+    for fam in fams:
+        combined = load_spec(fam).combined
+        for d in (None, *DEFECTS):
+            mods = [r for r in rows if r["family"] == fam and r["defect"] == d
+                    and r.get("physical")]
+            if not mods:
+                continue
+            cells = []
+            for g in groups:
+                check = combined.get(g)
+                ratios = [t / check.max_t2 for t in (check.t2(r["physical"]) for r in mods)
+                          if t is not None] if check else []
+                cells.append(f"{min(ratios):.2f} – {max(ratios):.2f}" if ratios else "—")
+            out.append(f"| {fam} | {d or 'healthy'} | {len(mods)} | " + " | ".join(cells) + " |")
+    return [*out, ""]
+
+
 def _values(rows: list[dict[str, Any]], family: str, defect: str | None, key: str
             ) -> list[float]:
     return [r["physical"][key] for r in rows if r["family"] == family and r["defect"] == defect
@@ -191,6 +223,7 @@ def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float,
             "`model-unidentified`.", ""]
     out += rates(rows, "default_verdict", "default_failed")
     out += margins(rows)
+    out += combined_margins(rows)
     return "\n".join(out)
 
 
