@@ -11,7 +11,8 @@ the acceptance spec (the family's own ``profiles/acceptance/<family>.toml``, or 
 the generic ``default`` spec's physical windows are judged on the same sweeps. Writes the whole
 of ``benchmarks/reports/acceptance.md``: per family the healthy modules' verdicts (false
 rejects: ``reject`` on a healthy module) and per family and defect the reject rate, with the
-checks that failed. ``--work DIR`` keeps the sweeps and reuses complete ones. ``--fast``: the
+checks that failed; each defect's signature measurement against the windows, each combined
+check's T² over its limit, and every broken module not rejected against its healthy twin. ``--work DIR`` keeps the sweeps and reuses complete ones. ``--fast``: the
 paper family on ``FAST_DURATION`` s sweeps, one healthy module and one broken per defect, no
 grey-box, a 10 % budget, into a temporary report (for tests).
 """
@@ -130,12 +131,7 @@ def margins(rows: list[dict[str, Any]]) -> list[str]:
     def span(vals: list[float]) -> str:
         return f"{min(vals):.4g} – {max(vals):.4g}" if vals else "—"
 
-    def win(w: tuple[float | None, float | None] | None) -> str:
-        if w is None:
-            return "—"
-        lo, hi = ("-inf" if w[0] is None else f"{w[0]:.4g}"), ("inf" if w[1] is None
-                                                              else f"{w[1]:.4g}")
-        return f"[{lo}, {hi}]"
+    win = _window_text
 
     for d, key in SIGNATURE.items():
         for fam in dict.fromkeys(r["family"] for r in rows):
@@ -178,6 +174,43 @@ def combined_margins(rows: list[dict[str, Any]]) -> list[str]:
                           if t is not None] if check else []
                 cells.append(f"{min(ratios):.2f} – {max(ratios):.2f}" if ratios else "—")
             out.append(f"| {fam} | {d or 'healthy'} | {len(mods)} | " + " | ".join(cells) + " |")
+    return [*out, ""]
+
+
+def _window_text(w: tuple[float | None, float | None] | None) -> str:
+    if w is None:
+        return "—"
+    lo, hi = ("-inf" if w[0] is None else f"{w[0]:.4g}"), ("inf" if w[1] is None
+                                                          else f"{w[1]:.4g}")
+    return f"[{lo}, {hi}]"
+
+
+def misses(rows: list[dict[str, Any]]) -> list[str]:
+    """Every broken module the family spec did not reject: its defect's signature measurement
+    against its healthy twin (the same serial) and the family window, and each combined check's
+    T² over its limit: how far inside the healthy spread the defect left it."""
+    from tecctl.acceptance import load_spec
+
+    missed = [r for r in rows if r["defect"] and r["verdict"] not in ("reject", "n/a")
+              and r["family"] in _builtin() and r.get("physical")]
+    if not missed:
+        return []
+    out = ["## The misses: each broken module not rejected", "",
+           "The defect's signature measurement on the module and on its healthy twin (same "
+           "serial), the family's window, and each combined check's T² over its limit.", "",
+           "| family | defect | module | measurement | healthy twin | broken | family window "
+           "| combined T² / limit |", "|---|---|---|---|---|---|---|---|"]
+    for r in missed:
+        key, spec = SIGNATURE[r["defect"]], load_spec(r["family"])
+        twin = next((t for t in rows if t["family"] == r["family"] and t["serial"] == r["serial"]
+                     and t["defect"] is None), None)
+        ratios = ", ".join(f"{g} {t / c.max_t2:.2f}" for g, c in spec.combined.items()
+                           if (t := c.t2(r["physical"])) is not None)
+        healthy = (twin or {}).get("physical", {}).get(key)
+        window = spec.physical.get(key)
+        out.append(f"| {r['family']} | {r['defect']} | {r['serial']} | {key} | "
+                   f"{'—' if healthy is None else f'{healthy:.4g}'} | "
+                   f"{r['physical'][key]:.4g} | {_window_text(window)} | {ratios or '—'} |")
     return [*out, ""]
 
 
@@ -224,6 +257,7 @@ def report(rows: list[dict[str, Any]], args: argparse.Namespace, took: float,
     out += rates(rows, "default_verdict", "default_failed")
     out += margins(rows)
     out += combined_margins(rows)
+    out += misses(rows)
     return "\n".join(out)
 
 
