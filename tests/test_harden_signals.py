@@ -4,50 +4,35 @@ sample count matches its rows. Each test runs ``tecctl excite --realtime`` in a 
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
+from signal_runs import (
+    EXITS,
+    ROOT,
+    WAIT_S,
+    check_closed_log,
+    check_killed_log,
+    finished,
+    rows,
+    tecctl_env,
+    wait_for,
+)
 
 from tecctl.commands.emulate import make_emulator
 from tecctl.log import load_log
 
-ROOT = Path(__file__).resolve().parents[1]
-WAIT_S = 60.0  # bound on every wait: interpreter start, imports, first samples, shutdown
-EXITS = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
-
-
-def wait_for(pred: Callable[[], bool], timeout: float = WAIT_S) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)  # polling a condition, not waiting a fixed time for it
-    return bool(pred())
-
-
-def rows(log: Path) -> int:
-    """Complete rows on disk (a torn last line is not a row)."""
-    try:
-        text = (log / "samples.csv").read_text()
-    except FileNotFoundError:
-        return 0
-    return max(0, text.count("\n") - 1)
-
 
 @contextmanager
 def excite(out: Path, *link: str) -> Iterator[subprocess.Popen[str]]:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / ".typecheck"),
-                                                        os.environ.get("PYTHONPATH", "")]),
-           "TECCTL_DB": "none"}
+    env = tecctl_env()
     proc = subprocess.Popen(
         [sys.executable, "-m", "tecctl", "excite", *link, "--realtime", "--profile", "step",
          "--out", str(out)], cwd=out.parent, env=env, stdout=subprocess.PIPE,
@@ -60,19 +45,6 @@ def excite(out: Path, *link: str) -> Iterator[subprocess.Popen[str]]:
         if proc.poll() is None:
             proc.kill()
         proc.communicate(timeout=WAIT_S)
-
-
-def finished(proc: subprocess.Popen[str]) -> tuple[int, str]:
-    _, err = proc.communicate(timeout=WAIT_S)
-    return proc.returncode, err
-
-
-def check_closed_log(out: Path, reason: str) -> Any:
-    log = load_log(out, allow_incomplete=True)
-    meta = json.loads((out / "meta.json").read_text())
-    assert meta["complete"] is False and meta["end_reason"] == reason
-    assert meta["n_samples"] == log.n_samples == rows(out)  # the writer's count is the data's
-    return log
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
@@ -105,10 +77,7 @@ def test_after_sigkill_the_loader_recovers_the_true_count(tmp_path: Path) -> Non
         proc.kill()
         code, _ = finished(proc)
     assert code == -signal.SIGKILL
-    log = load_log(out, allow_incomplete=True)
-    assert log.n_samples == rows(out) > 0
-    assert log.meta["not_closed"] is True and "not closed" in log.meta["end_reason"]
-    assert sum(r["n_samples"] for r in log.meta["runs"]) == log.n_samples
+    check_killed_log(out)
 
 
 @pytest.fixture

@@ -126,6 +126,10 @@ def tune(
             from tecctl.commands.check import check_board
 
             check_board(drv, skip=no_check)
+            # the module is driven from here on (minutes on a board): say so before it starts
+            what = "the closed-loop check" if from_log is not None else f"the {method} test"
+            err_console.print(f"[dim]tune: {what} on {driver} at {setpoint:g} °C (the output "
+                              f"is on until it ends)[/]", highlight=False)
             res = tune_verified(drv, method, rule, setpoint, test_opts, model=model,
                                 model_stats=stats, limit_a=float(limits.current_a),
                                 check_step=check_step, check_tries=check_tries, detune=detune,
