@@ -177,3 +177,27 @@ def test_an_interrupted_run_leaves_the_output_off_and_its_files_whole(
                   else f"terminated ({handled.name})")
         check_closed_log(out, reason)
 
+
+
+@pytest.mark.parametrize("late", [pytest.param(signal.SIGINT, id="SIGINT"),
+                                  pytest.param(signal.SIGTERM, id="SIGTERM",
+                                               marks=pytest.mark.slow)])
+def test_a_signal_after_the_cleanup_cannot_change_how_the_run_ends(
+        late: signal.Signals, tmp_path: Path) -> None:
+    """Ctrl-C, then another signal once the output is off ("output disabled" is printed after
+    the handlers are gone): the run still exits 130, without a traceback or "Aborted!" (it
+    died of the second SIGINT, -2, when the interpreter's own handlers were back)."""
+    out = tmp_path / "log"
+    run = Tecctl([*command_args("excite", "sim", out), "--driver", "sim"], cwd=tmp_path)
+    try:
+        run.wait_until(lambda: rows(out) >= LOG_ROWS, "logging")
+        run.signal(signal.SIGINT)
+        assert wait_for(lambda: "output disabled" in run.stderr or not run.running())
+        if run.running():  # else it is gone already and nothing can reach it
+            run.signal(late)
+        code, err = run.finish()
+    finally:
+        run.close()
+    assert code == 130, err
+    assert "Traceback" not in err and "Aborted" not in err, err
+    check_closed_log(out, "interrupted (Ctrl-C)")

@@ -114,8 +114,9 @@ def stop_reason(exc: BaseException) -> str:
 def stop_signals() -> Iterator[None]:
     """While inside: SIGINT raises :class:`KeyboardInterrupt`, SIGTERM / SIGHUP raise
     :class:`Terminated` — once; a later one (during the cleanup the first started) is only
-    reported. Previous handlers come back on exit. Outside the main thread (where Python
-    delivers signals) it does nothing."""
+    reported. Previous handlers come back on exit, unless a signal fired: then the three stay
+    ignored, so nothing after the cleanup can change how the process ends. Outside the main
+    thread (where Python delivers signals) it does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -136,7 +137,15 @@ def stop_signals() -> Iterator[None]:
         yield
     finally:
         for sig, old in saved.items():
-            signal.signal(sig, signal.SIG_DFL if old is None else old)  # None: set outside Python
+            if fired:
+                # the process is on its way out with the first signal's exit code: a later one
+                # must not end it another way (the restored Ctrl-C handler raising in click's
+                # exit path, or the default action once the interpreter resets its Python
+                # handlers at shutdown, which made a double Ctrl-C exit -2). SIG_IGN survives
+                # that reset.
+                signal.signal(sig, signal.SIG_IGN)
+            else:
+                signal.signal(sig, signal.SIG_DFL if old is None else old)  # None: set outside
 
 
 @contextmanager
