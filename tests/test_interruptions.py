@@ -112,7 +112,7 @@ def driving(run: Tecctl, command: str, out: Path, emu: dict[str, Any] | None) ->
 
 @contextmanager
 def linked_to(link: str, watchdog: float, monkeypatch: pytest.MonkeyPatch
-                       ) -> Iterator[tuple[dict[str, Any] | None, list[str], dict[str, str]]]:
+              ) -> Iterator[tuple[dict[str, Any] | None, list[str], dict[str, str]]]:
     """The simulator (no emulator; ``--driver sim``) or an emulated board."""
     if link == "sim":
         yield None, ["--driver", "sim"], {}
