@@ -163,10 +163,15 @@ def test_cli_asks_the_registry_what_is_needed(tmp_path: Path) -> None:
                                   "/dev/null-none"])
         assert res.exit_code == 2 and res.stderr.startswith("error:"), res.output
         assert option in res.stderr and "Traceback" not in res.output
-    # autotuned-pid without --gains tunes on the driver in use, a board too (said first): here
-    # the board's port does not open, a driver error
+    # autotuned-pid without --gains tunes on the driver in use, a board too, after the board's
+    # commissioning check: here the board's port does not open, a driver error
     res = runner.invoke(app, ["control", "-c", "autotuned-pid", "--driver", "mecom", "--port",
                               "/dev/null-none"])
+    assert res.exit_code == 3 and "Traceback" not in res.output, res.output
+    assert res.stderr.startswith("error:") and "/dev/null-none" in res.stderr
+    # skipping the check, the tune says first that it drives the board
+    res = runner.invoke(app, ["control", "-c", "autotuned-pid", "--driver", "mecom", "--port",
+                              "/dev/null-none", "--no-check"])
     assert res.exit_code == 3 and "Traceback" not in res.output, res.output
     assert "on the board (mecom)" in res.stderr and "error:" in res.stderr
 

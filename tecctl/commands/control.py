@@ -37,7 +37,12 @@ from tecctl.commands.common import (
     print_json,
     stop_reason,
 )
-from tecctl.commands.control_setup import controller_resources, estimator_json, metrics_table
+from tecctl.commands.control_setup import (
+    check_model_needs,
+    controller_resources,
+    estimator_json,
+    metrics_table,
+)
 from tecctl.errors import ConfigError, LimitTrip, TecctlError
 
 
@@ -135,6 +140,9 @@ def control(
         require_plant_controls(scen, make_driver())  # before anything runs or is tuned
         if overshoot_mk is not None and not overshoot_mk > 5.0:
             raise ConfigError("--overshoot-mk must be > 5 (the MPC keeps 5 mK for model error)")
+        # what --model must provide is known before the board is touched: a missing option is
+        # a usage error (exit 2), not a commissioning run first
+        check_model_needs(names, model, estimator)
         if not cls.simulated and not no_check:  # before anything (a tune included) drives it
             from tecctl.commands.check import check_board
 

@@ -49,6 +49,20 @@ def estimator_json(resources: Any) -> dict[str, Any]:
     return {"estimator": resources.noise.kwargs()}
 
 
+def check_model_needs(names: list[str], model: Path | None, estimator: str | None) -> None:
+    """Without ``--model``, a controller that needs a fitted model is a ConfigError naming the
+    option — raised before any driver is opened (the gains and the oracle are not from it)."""
+    from tecctl.control.registry import GAINS, ORACLE, describe_need, requirements
+
+    if model is not None:
+        return
+    for name in names:
+        need = requirements([name], estimator) - {GAINS, ORACLE}
+        if need:
+            how = "; ".join(describe_need(n) for n in sorted(need))
+            raise ConfigError(f"controller {name!r} needs {how}")
+
+
 def controller_resources(names: list[str], model: Path | None, estimator: str | None,
                          meas_noise_mk: float, q_dist: float | None, q_boost: float | None,
                          gains: Path | None, simulated: bool, preset: str, module: str | None,
