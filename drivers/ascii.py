@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import re
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar
@@ -55,19 +54,25 @@ def load_table(table: str | Path | dict[str, Any]) -> dict[str, Any]:
     if isinstance(table, dict):
         data = dict(table)
     else:
+        from tecctl.inputs import parse_toml, read_text
+
         path = Path(table)
         try:
             if path.suffix == ".toml" or path.exists():
-                text = path.read_text()
+                text = read_text(path, "ASCII command table")
             else:
                 text = resources.files("tecctl_drivers").joinpath(f"{table}.toml").read_text()
-            data = tomllib.loads(text)
-        except (OSError, tomllib.TOMLDecodeError) as exc:
+            data = parse_toml(text, str(table))
+        except (OSError, ConfigError) as exc:
             raise ConfigError(f"cannot load ASCII command table {table!r}: {exc}") from None
     cmds = data.get("commands", {})
-    missing = [k for k in REQUIRED if k not in cmds]
+    missing = [k for k in REQUIRED if k not in cmds] if isinstance(cmds, dict) else REQUIRED
     if missing:
         raise ConfigError(f"ASCII command table lacks {', '.join(missing)}")
+    from tecctl.inputs.documents import AsciiTableDoc
+    from tecctl.inputs.schema import validate
+
+    validate(AsciiTableDoc, data, f"ASCII command table {table if not isinstance(table, dict) else ''}".rstrip())
     data.setdefault("terminator", "\n")
     data.setdefault("reply_terminator", "\n")
     data.setdefault("encoding", "ascii")

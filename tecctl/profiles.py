@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from tecctl.errors import ConfigError
+from tecctl.inputs import parse_toml, read_text
 
 Gen = Callable[[int, float, dict[str, Any], np.random.Generator], np.ndarray]
 
@@ -197,7 +198,14 @@ def _random_params(kind: str, amp: float, dur: float, rng: np.random.Generator) 
 def build_profile(doc: dict[str, Any], source: str, seed: int | None = None,
                   duration: float | None = None, max_current: float = 1.5) -> Profile:
     """Turn a parsed TOML document into concrete runs. ``seed`` and ``duration`` override the
-    file's (a duration override truncates the total length, keeping at least one run)."""
+    file's (a duration override truncates the total length, keeping at least one run). The
+    document is checked against :class:`tecctl.inputs.documents.ProfileDoc` first (keys, types,
+    ranges, sizes); the runs are built from it as written."""
+    from tecctl.inputs.documents import ProfileDoc
+    from tecctl.inputs.schema import validate
+
+    validate(ProfileDoc, doc, source,
+             phrase=lambda loc: "bad [generate] table" if loc[:1] == ("generate",) else None)
     name = str(doc.get("name", Path(source).stem))
     period = float(doc.get("sample_period", 0.1))
     if not 0.001 <= period <= 10:
@@ -273,13 +281,10 @@ def read_profile_doc(name_or_path: str) -> tuple[dict[str, Any], str]:
     elif path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ConfigError(f"profile file {path} not found")
-        text, source = path.read_text(), str(path)
+        text, source = read_text(path, "profile"), str(path)
     else:
         raise ConfigError(f"unknown profile {name_or_path!r}; built-in: {', '.join(sorted(builtins))}")
-    try:
-        return tomllib.loads(text), source
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: malformed TOML ({exc})") from None
+    return parse_toml(text, source), source
 
 
 def load_profile(name_or_path: str, seed: int | None = None, duration: float | None = None,

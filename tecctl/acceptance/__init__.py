@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import Any
 
 from tecctl.acceptance.physical import MEASUREMENTS
 from tecctl.errors import ConfigError
+from tecctl.inputs import parse_toml, read_text
 
 DEFAULT_SPEC = "default"
 _FIT_KEYS = {"min_validation_r2", "max_greybox_rmse_mk", "greybox_validated"}
@@ -135,11 +135,8 @@ def load_spec(name_or_path: str | Path | None = None) -> AcceptanceSpec:
         if not p.is_file():
             raise ConfigError(f"acceptance spec {key!r}: no such file (built-in: "
                               f"{', '.join(sorted(builtins))})")
-        text, source = p.read_text(), str(p)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"acceptance spec {source}: invalid TOML ({exc})") from None
+        text, source = read_text(p, "acceptance spec"), str(p)
+    data = parse_toml(text, f"acceptance spec {source}", how="invalid TOML")
     unknown = set(data) - {"name", "description", "fit", "physical", "closed_loop"}
     if unknown:
         raise ConfigError(f"acceptance spec {source}: unknown keys {', '.join(sorted(unknown))}")
@@ -159,6 +156,10 @@ def load_spec(name_or_path: str | Path | None = None) -> AcceptanceSpec:
     validated = fit.get("greybox_validated", False)
     if not isinstance(validated, bool):
         raise ConfigError(f"acceptance spec {source}: greybox_validated must be true or false")
+    from tecctl.inputs.documents import SpecDoc
+    from tecctl.inputs.schema import validate
+
+    validate(SpecDoc, data, f"acceptance spec {source}")  # types and ranges of every key
     return AcceptanceSpec(
         name=str(data.get("name", Path(source).stem)), source=source,
         sha256=hashlib.sha256(text.encode()).hexdigest(),

@@ -16,7 +16,6 @@ A scenario file (built-ins in ``profiles/scenarios/``; any path works)::
 from __future__ import annotations
 
 import itertools
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from tecctl.errors import ConfigError
+from tecctl.inputs import parse_toml, read_text
 
 DISTURBANCE_KINDS = ("current", "heat_load", "ambient")
 
@@ -84,6 +84,12 @@ class Scenario:
 
 
 def parse_scenario(doc: dict[str, Any], source: str) -> Scenario:
+    """A scenario from its parsed TOML ``doc``, checked against
+    :class:`tecctl.inputs.documents.ScenarioDoc` first (keys, types, ranges, sizes)."""
+    from tecctl.inputs.documents import ScenarioDoc
+    from tecctl.inputs.schema import validate
+
+    validate(ScenarioDoc, doc, source)
     try:
         setpoints = [(float(a), float(b)) for a, b in doc["setpoints"]]
         duration = float(doc["duration"])
@@ -125,9 +131,5 @@ def load_scenario(name_or_path: str) -> Scenario:
         if not path.is_file():
             raise ConfigError(f"unknown scenario {name_or_path!r}; built-in: "
                               f"{', '.join(sorted(builtins))}")
-        text, source = path.read_text(), str(path)
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: malformed TOML ({exc})") from None
-    return parse_scenario(doc, source)
+        text, source = read_text(path, "scenario"), str(path)
+    return parse_scenario(parse_toml(text, source), source)

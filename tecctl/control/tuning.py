@@ -140,12 +140,14 @@ class TuneResult:
     def load(cls, path: str | Path, require_verified: bool = True) -> TuneResult:
         """Read a gains file; unless ``require_verified`` is False, one whose gains did not pass
         their closed-loop check (or were never checked) is a ConfigError naming the fix."""
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{path}: cannot read the gains file ({exc})") from None
+        from tecctl.inputs import read_json
+        from tecctl.inputs.documents import GainsDoc
+        from tecctl.inputs.schema import validate
+
+        d = read_json(path, "gains file")
         if not isinstance(d, dict):
             raise ConfigError(f"{path}: not a `tecctl tune` gains file")
+        validate(GainsDoc, d, f"{path}: not a valid `tecctl tune` gains file")
         d.pop("kind", None)
         try:
             res = cls.from_dict(d)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import warnings
 from dataclasses import dataclass
@@ -13,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from tecctl.errors import LogError
+from tecctl.inputs import read_json
 from tecctl.log.writer import BASE_COLUMNS, LOG_FORMAT, TRUTH_COLUMNS
 from tecctl.serials import serial_problem
 
@@ -53,10 +53,7 @@ def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
     meta_path, csv_path = p / "meta.json", p / "samples.csv"
     if not meta_path.is_file() or not csv_path.is_file():
         raise LogError(f"{p}: not a tecctl log (needs meta.json and samples.csv)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise LogError(f"{meta_path}: malformed JSON ({exc})") from None
+    meta = read_json(meta_path, "log metadata", error=LogError)
     if not isinstance(meta, dict) or meta.get("format") != LOG_FORMAT:
         raise LogError(f"{meta_path}: unknown log format {meta.get('format') if isinstance(meta, dict) else meta!r}")
     if not meta.get("complete", False) and not allow_incomplete:
@@ -72,6 +69,10 @@ def load_log(path: str | Path, allow_incomplete: bool = False) -> SweepLog:
     module = meta.get("module")
     if module is not None and (why := serial_problem(module)) is not None:
         raise LogError(f"{meta_path}: module {why}")
+    from tecctl.inputs.documents import LogMetaDoc
+    from tecctl.inputs.schema import validate
+
+    validate(LogMetaDoc, meta, str(meta_path), error=LogError)  # the keys read from here on
     try:
         text = csv_path.read_text()
     except (OSError, UnicodeDecodeError) as exc:

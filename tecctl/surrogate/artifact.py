@@ -146,16 +146,19 @@ def read_meta(path: str | Path) -> tuple[Path, dict[str, Any]]:
         p = p.parent
     if not (p / META).is_file() or not (p / WEIGHTS).is_file():
         raise ConfigError(f"{p}: not a tecctl model (needs {META} and {WEIGHTS})")
-    try:
-        meta = json.loads((p / META).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p / META}: malformed JSON ({exc})") from None
+    from tecctl.inputs import read_json
+
+    meta = read_json(p / META, "model metadata")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise ConfigError(f"{p}: unknown model format {got!r} (this tecctl reads {FORMAT})")
     if not _compatible(str(meta.get("tecctl_version", ""))):
         raise ConfigError(f"{p}: model written by tecctl {meta.get('tecctl_version')}, this is "
                           f"{__version__}; refit it with `tecctl fit`")
+    from tecctl.inputs.documents import ModelMetaDoc
+    from tecctl.inputs.schema import validate
+
+    validate(ModelMetaDoc, meta, str(p / META))  # identity keys: text, greybox a table
     return p, meta
 
 
