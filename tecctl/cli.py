@@ -3,7 +3,12 @@ python-can, filterpy) happen inside the commands that need them, so ``tecctl --h
 
 from __future__ import annotations
 
+import sys
+from collections.abc import Sequence
+from typing import Any
+
 import typer
+from typer.core import TyperGroup
 
 from tecctl import __version__
 from tecctl.commands import accept as _accept
@@ -16,8 +21,46 @@ from tecctl.commands import modules as _modules
 from tecctl.commands import report as _report
 from tecctl.commands import tune as _tune
 
+
+class _OneLineErrors(TyperGroup):
+    """The root command: a usage error (an unknown option, a value that does not parse) and a
+    :class:`~tecctl.errors.TecctlError` raised while options are parsed (their range checks,
+    :func:`tecctl.inputs.option_check`) are one ``error:`` line and their exit code (2), as
+    every error inside a command is (:func:`tecctl.commands.common.error_edge`)."""
+
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None,
+             complete_var: str | None = None, standalone_mode: bool = True,
+             **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, **extra)
+        from tecctl.commands.common import err_console
+        from tecctl.errors import TecctlError
+
+        try:
+            code = super().main(args, prog_name, complete_var, False, **extra)
+        except typer.TyperException as exc:  # click's usage errors
+            if type(exc).__name__ == "NoArgsIsHelpError":  # `tecctl` alone: the help, as typer
+                exc.show()  # type: ignore[attr-defined]
+            else:
+                ctx = getattr(exc, "ctx", None)
+                hint = f" (see '{ctx.command_path} -h')" if ctx is not None else ""
+                from rich.markup import escape
+
+                err_console.print(f"[bold red]error:[/] {escape(exc.format_message() + hint)}",
+                                  highlight=False, soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except TecctlError as exc:
+            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            err_console.print("aborted", highlight=False)
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
     name="tecctl",
+    cls=_OneLineErrors,
     help="Hardware-in-the-loop calibration and control of the TEC in a DFB-laser butterfly package.",
     context_settings={"help_option_names": ["-h", "--help"]},
     no_args_is_help=True,

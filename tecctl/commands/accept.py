@@ -9,6 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from tecctl.commands.common import (
+    SEED,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -52,7 +53,8 @@ def accept(
     defect: Annotated[str | None, typer.Option(
         help="sim: a deliberately broken module (tecctl.plant.defects); default the log's.")
                       ] = None,
-    seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
+    seed: Annotated[int, typer.Option(callback=SEED,
+        help="Sensor-noise seed on sim.")] = 0,
     realtime: RealtimeOpt = False,
     port: PortOpt = None,
     address: AddressOpt = None,

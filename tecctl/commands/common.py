@@ -26,6 +26,7 @@ import typer
 from rich.console import Console
 
 from tecctl.errors import ConfigError, TecctlError
+from tecctl.inputs import SEED_MAX, option_check
 from tecctl.jsonable import json_default
 from tecctl.plant.foreign import FAMILIES
 
@@ -54,12 +55,20 @@ ModuleOpt = Annotated[str | None, typer.Option(
                            "a reproducible ±10 % spread.", callback=_serial_option)]
 PortOpt = Annotated[str | None, typer.Option(
     help="Serial port or pyserial URL (/dev/ttyUSB0, socket://host:port, loop://).",
-    envvar="TECCTL_PORT")]
-AddressOpt = Annotated[int | None, typer.Option(help="Device address (MeCom) or node id (CAN).")]
-BaudOpt = Annotated[int | None, typer.Option(help="Serial baud rate (driver default if unset).")]
-InterfaceOpt = Annotated[str | None, typer.Option(help="python-can interface (socketcan, pcan, virtual, …).")]
-ChannelOpt = Annotated[str | None, typer.Option(help="python-can channel (can0, PCAN_USBBUS1, …).")]
-TimeoutOpt = Annotated[float | None, typer.Option(help="Per-request timeout in seconds.")]
+    envvar="TECCTL_PORT", callback=option_check("--port"))]
+AddressOpt = Annotated[int | None, typer.Option(
+    help="Device address (MeCom, 0..255) or node id (CAN).", callback=option_check(
+        "--address", ge=0, le=255))]
+BaudOpt = Annotated[int | None, typer.Option(
+    help="Serial baud rate (driver default if unset).",
+    callback=option_check("--baud", ge=50, le=10_000_000))]
+InterfaceOpt = Annotated[str | None, typer.Option(
+    help="python-can interface (socketcan, pcan, virtual, …).",
+    callback=option_check("--interface"))]
+ChannelOpt = Annotated[str | None, typer.Option(
+    help="python-can channel (can0, PCAN_USBBUS1, …).", callback=option_check("--channel"))]
+TimeoutOpt = Annotated[float | None, typer.Option(
+    help="Per-request timeout in seconds.", callback=option_check("--timeout", gt=0, le=3600))]
 RealtimeOpt = Annotated[bool, typer.Option(help="Run the simulator in wall-clock time.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")]
 CurrentLimitOpt = Annotated[float, typer.Option(help="Current clamp (A).")]
@@ -68,8 +77,11 @@ TcMaxOpt = Annotated[float, typer.Option(help="Upper edge of the Tc safety windo
 DbOpt = Annotated[str | None, typer.Option(
     "--db", help="Calibration record (SQLite); default ./tecctl.db.", envvar="TECCTL_DB")]
 StationOpt = Annotated[str | None, typer.Option(
-    help="Station name recorded with the run; default the host name.", envvar="TECCTL_STATION")]
-LotOpt = Annotated[str | None, typer.Option(help="Production lot recorded with the run.")]
+    help="Station name recorded with the run; default the host name.", envvar="TECCTL_STATION",
+    callback=option_check("--station"))]
+LotOpt = Annotated[str | None, typer.Option(help="Production lot recorded with the run.",
+                                            callback=option_check("--lot"))]
+SEED = option_check("--seed", ge=0, le=SEED_MAX)  # numpy refuses a negative seed
 
 
 INTERRUPT_EXIT = 130  # 128 + SIGINT
@@ -161,6 +173,9 @@ def make_limits(current_limit: float, tc_min: float, tc_max: float) -> Any:
     """The safety limits from ``--current-limit/--tc-min/--tc-max``; bad values are a ConfigError."""
     from tecctl.driver import Limits
 
+    if not all(math.isfinite(v) for v in (current_limit, tc_min, tc_max)):
+        raise ConfigError(f"invalid safety limits: --current-limit {current_limit:g}, --tc-min "
+                          f"{tc_min:g} and --tc-max {tc_max:g} must be finite numbers")
     try:
         return Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
     except ValueError as exc:

@@ -9,6 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tecctl.commands.common import (
+    SEED,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -36,6 +37,7 @@ from tecctl.commands.common import (
 )
 from tecctl.commands.control_setup import controller_resources, estimator_json, metrics_table
 from tecctl.errors import ConfigError, LimitTrip, TecctlError
+from tecctl.inputs import MAX_DURATION_S, option_check
 
 
 def control(
@@ -61,11 +63,14 @@ def control(
              "filter, row 'mpc+ukf'); ukf+ff+pid / ekf+ff+pid take only their own kind. Needs "
              "--model with a grey-box model.")] = None,
     meas_noise_mk: Annotated[float, typer.Option(
+        callback=option_check("--meas-noise-mk", gt=0, le=1e4),
         help="Estimator measurement noise (mK, 1 sigma); default the sim sensor's 2 mK.")] = 2.0,
     q_dist: Annotated[float | None, typer.Option(
+        callback=option_check("--q-dist", gt=0, le=1e3),
         help="Estimator process noise of the heat-load disturbance random walk (W/sqrt(s)); "
              "default 3e-3, for mpc 3e-4 (its filter is adaptive).")] = None,
     q_boost: Annotated[float | None, typer.Option(
+        callback=option_check("--q-boost", ge=1, le=1e6),
         help="Innovation-adaptive process noise: the most the estimator may scale its noise "
              "amplitudes when the innovations outgrow their spread (1 = fixed Q); default 1, "
              "for mpc 100.")] = None,
@@ -82,8 +87,10 @@ def control(
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = 85.0,
-    seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
+    seed: Annotated[int, typer.Option(callback=SEED,
+        help="Sensor-noise seed on sim.")] = 0,
     preroll: Annotated[float, typer.Option(
+        callback=option_check("--preroll", ge=0, le=MAX_DURATION_S),
         help="Seconds to hold the initial setpoint before a run on real boards (unlogged).")] = 60.0,
     plot: Annotated[Path | None, typer.Option(help="Write the Fig. 5-7 style plot (PNG).")] = None,
     log: Annotated[Path | None, typer.Option(help="Log directory (one per controller with --compare).")
@@ -100,6 +107,7 @@ def control(
         "--no-supervisor", help="Run the controller raw, without the online supervisor that "
                                 "switches to a safe PID when the loop goes wrong.")] = False,
     overshoot_mk: Annotated[float | None, typer.Option(
+        callback=option_check("--overshoot-mk", gt=5, le=1e6, why="must be > 5 (the MPC keeps 5 mK for model error)"),
         help="mpc: constrain the predicted overshoot of a setpoint step to this many mK "
              "(minus a 5 mK model-error margin); default unconstrained.")] = None,
 ) -> None:

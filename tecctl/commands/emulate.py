@@ -9,6 +9,7 @@ from typing import Annotated, Any
 import typer
 
 from tecctl.commands.common import (
+    SEED,
     AddressOpt,
     ChannelOpt,
     InterfaceOpt,
@@ -19,6 +20,7 @@ from tecctl.commands.common import (
     error_edge,
 )
 from tecctl.errors import ConfigError
+from tecctl.inputs import option_check
 
 BOARDS = ("mecom", "ascii", "can")
 DEFAULT_TCP = {"mecom": 50000, "ascii": 50001}
@@ -27,29 +29,36 @@ DEFAULT_TCP = {"mecom": 50000, "ascii": 50001}
 def emulate(
     board: Annotated[str, typer.Argument(help="Board to emulate: mecom, ascii or can.")],
     tcp: Annotated[int | None, typer.Option(
-        "--tcp", help="Serve on this loopback TCP port (0 picks a free one). Default: 50000 for "
+        "--tcp", callback=option_check("--tcp", ge=0, le=65535),
+        help="Serve on this loopback TCP port (0 picks a free one). Default: 50000 for "
                       "mecom, 50001 for ascii.")] = None,
     pty: Annotated[bool, typer.Option("--pty", help="Serve on a pseudo-terminal (path printed).")
                    ] = False,
-    host: Annotated[str, typer.Option(help="Address to listen on with --tcp.")] = "127.0.0.1",
+    host: Annotated[str, typer.Option(callback=option_check("--host"),
+        help="Address to listen on with --tcp.")] = "127.0.0.1",
     preset: PresetOpt = "paper",
     defect: Annotated[str | None, typer.Option(
         help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
              "weak-bond; tecctl.plant.defects).")] = None,
     module: ModuleOpt = None,
-    seed: Annotated[int, typer.Option(help="Sensor-noise seed.")] = 0,
+    seed: Annotated[int, typer.Option(callback=SEED,
+        help="Sensor-noise seed.")] = 0,
     fault: Annotated[list[str] | None, typer.Option(
-        "--fault", help="Inject a fault: NAME[@N|@Ts][+] with NAME one of drop, badcrc, garble, "
+        "--fault", callback=option_check("--fault"),
+        help="Inject a fault: NAME[@N|@Ts][+] with NAME one of drop, badcrc, garble, "
                         "delay, errorN, nan, range, disconnect, stuck (CAN). Repeatable.")] = None,
-    fault_delay: Annotated[float, typer.Option(help="Seconds a 'delay' fault holds a reply.")
+    fault_delay: Annotated[float, typer.Option(callback=option_check("--fault-delay", ge=0, le=3600),
+        help="Seconds a 'delay' fault holds a reply.")
                            ] = 0.5,
     watchdog: Annotated[float | None, typer.Option(
+        callback=option_check("--watchdog", ge=0, le=3600),
         help="Turn the output off after this many seconds without a command (0: never). "
              "Default 1.0 (serial), 0.5 (CAN, as the profile states).")] = None,
     address: AddressOpt = None,
     interface: InterfaceOpt = None,
     channel: ChannelOpt = None,
-    duration: Annotated[float | None, typer.Option(help="Stop after this many seconds.")] = None,
+    duration: Annotated[float | None, typer.Option(callback=option_check("--duration", gt=0, le=1e9),
+        help="Stop after this many seconds.")] = None,
 ) -> None:
     """Run a virtual MeCom, ASCII or CAN board around the simulated plant, in real time.
 

@@ -9,6 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tecctl.commands.common import (
+    SEED,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -35,6 +36,7 @@ from tecctl.commands.common import (
     stop_reason,
 )
 from tecctl.errors import DatabaseError, LimitTrip, TecctlError
+from tecctl.inputs import option_check
 
 
 def excite(
@@ -48,8 +50,10 @@ def excite(
     defect: Annotated[str | None, typer.Option(
         help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
              "weak-bond; tecctl.plant.defects).")] = None,
-    duration: Annotated[float | None, typer.Option(help="Cap the total duration (s).")] = None,
-    seed: Annotated[int | None, typer.Option(help="Override the profile's seed.")] = None,
+    duration: Annotated[float | None, typer.Option(callback=option_check("--duration", gt=0, le=1e9),
+        help="Cap the total duration (s).")] = None,
+    seed: Annotated[int | None, typer.Option(callback=SEED,
+        help="Override the profile's seed.")] = None,
     realtime: RealtimeOpt = False,
     port: PortOpt = None,
     address: AddressOpt = None,

@@ -20,6 +20,7 @@ from rich.progress import (
 from rich.table import Table
 
 from tecctl.commands.common import (
+    SEED,
     DbOpt,
     JsonOpt,
     LotOpt,
@@ -30,6 +31,7 @@ from tecctl.commands.common import (
     print_json,
 )
 from tecctl.fitting import MODEL_CHOICES, FitOptions
+from tecctl.inputs import option_check
 
 if TYPE_CHECKING:
     from tecctl.fitting import FitProgress, FitSummary
@@ -49,9 +51,12 @@ def fit(
         "--model", help="arxk (default: ARX + kernel correction, see README 'Data efficiency "
                         "beyond the paper'), arx, ridge, pinn, physfeat, nn, or both (pinn and nn "
                         "into OUT/pinn and OUT/nn).")] = "arxk",
-    seed: Annotated[int, typer.Option(help="Seed of the budget draw and the weights.")] = 0,
-    max_epochs: Annotated[int, typer.Option(help="Epoch cap (the paper's 1000).")] = 1000,
-    threads: Annotated[int, typer.Option(help="torch CPU threads.")] = 2,
+    seed: Annotated[int, typer.Option(callback=SEED,
+        help="Seed of the budget draw and the weights.")] = 0,
+    max_epochs: Annotated[int, typer.Option(callback=option_check("--max-epochs", ge=1, le=1_000_000),
+        help="Epoch cap (the paper's 1000).")] = 1000,
+    threads: Annotated[int, typer.Option(callback=option_check("--threads", ge=1, le=1024),
+        help="torch CPU threads.")] = 2,
     plots: Annotated[Path | None, typer.Option(
         help="Write the scatter (Fig. 2) and correction (Fig. 4) PNGs here.")] = None,
     no_lags: Annotated[bool, typer.Option(
@@ -65,8 +70,10 @@ def fit(
                              "--estimator`; it costs seconds).")] = False,
     json_out: JsonOpt = False,
     workers: Annotated[int | None, typer.Option(
+        callback=option_check("--workers", ge=1, le=1024),
         help="Batch: fit in N local worker processes (one torch thread each).")] = None,
     cluster: Annotated[str | None, typer.Option(
+        callback=option_check("--cluster"),
         help="Batch: fit on this Dask distributed scheduler (tcp://host:8786).")] = None,
     accept: Annotated[str | None, typer.Option(
         help="Acceptance spec (TOML path or built-in name; default the shipped 'default'; "

@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from tecctl.commands.common import (
+    SEED,
     AddressOpt,
     BaudOpt,
     ChannelOpt,
@@ -33,6 +34,7 @@ from tecctl.commands.common import (
     out_console,
     print_json,
 )
+from tecctl.inputs import MAX_DURATION_S, TEMP_RANGE, option_check
 
 
 def tune(
@@ -46,16 +48,23 @@ def tune(
         help="Identify a SOPDT from this sweep log (`tecctl excite`; or a directory of logs) "
              "instead of a relay/step test; the gains are still checked on --driver.")] = None,
     check_step: Annotated[float, typer.Option(
+        callback=option_check("--check-step", ge=-20, le=20),
         help="The closed-loop check's setpoint step (K): setpoint -> +step -> back.")] = 1.0,
     check_tries: Annotated[int, typer.Option(
+        callback=option_check("--check-tries", ge=1, le=100),
         help="Checks before giving up, each detuned by --detune from the last.")] = 6,
     detune: Annotated[float, typer.Option(
+        callback=option_check("--detune", gt=0, lt=1),
         help="Detune factor per failed check: Kp, Kd x f; Ti / f.")] = 0.7,
-    setpoint: Annotated[float, typer.Option(help="Temperature (°C) the test runs at.")] = 25.0,
-    relay_a: Annotated[float, typer.Option(help="Relay amplitude (A) around the bias.")] = 0.3,
-    hysteresis_mk: Annotated[float, typer.Option(help="Relay hysteresis (mK); keep it above "
+    setpoint: Annotated[float, typer.Option(callback=option_check("--setpoint", ge=TEMP_RANGE[0], le=TEMP_RANGE[1]),
+        help="Temperature (°C) the test runs at.")] = 25.0,
+    relay_a: Annotated[float, typer.Option(callback=option_check("--relay-a", gt=0, le=100),
+        help="Relay amplitude (A) around the bias.")] = 0.3,
+    hysteresis_mk: Annotated[float, typer.Option(callback=option_check("--hysteresis-mk", gt=0, le=1e4),
+        help="Relay hysteresis (mK); keep it above "
                                                       "~4x the sensor noise.")] = 10.0,
     preroll: Annotated[float, typer.Option(
+        callback=option_check("--preroll", ge=0, le=MAX_DURATION_S),
         help="Seconds a board holds the setpoint before the test (the simulator settles).")
                        ] = 60.0,
     driver: DriverOpt = "sim",
@@ -71,12 +80,14 @@ def tune(
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = 85.0,
-    seed: Annotated[int, typer.Option(help="Sensor-noise seed on sim.")] = 0,
+    seed: Annotated[int, typer.Option(callback=SEED,
+        help="Sensor-noise seed on sim.")] = 0,
     search: Annotated[bool, typer.Option(
         help="After the rule's gains pass, search 2-DOF PID gains in closed loop on the same "
              "driver (tecctl's `searched-pid`, what `control -c auto` prefers over the rule's); "
              "each trial is a 31 s setpoint pattern on a board.")] = True,
     search_evals: Annotated[int, typer.Option(
+        callback=option_check("--search-evals", ge=0, le=100_000),
         help="Trials the search may run on the driver (about 31 s each on a board).")] = 150,
     force: Annotated[bool, typer.Option(help="Overwrite an existing gains file.")] = False,
     json_out: JsonOpt = False,
@@ -110,6 +121,9 @@ def tune(
 
             model, stats = identify_from_log(from_log, setpoint)
         limits = make_limits(current_limit, tc_min, tc_max)
+        if not tc_min < setpoint < tc_max:
+            raise ConfigError(f"--setpoint {setpoint:g} °C is outside the Tc safety window "
+                              f"({tc_min:g} .. {tc_max:g} °C)")
         cls = get_driver_class(driver)
         drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
                            realtime=realtime, port=port, address=address, baud=baud,

@@ -94,8 +94,11 @@ def _is_number(v: Any) -> bool:
 
 
 def _bounds_text(ge: float | None, gt: float | None, le: float | None, lt: float | None) -> str:
-    lo = f">= {ge:g}" if ge is not None else f"> {gt:g}" if gt is not None else ""
-    hi = f"<= {le:g}" if le is not None else f"< {lt:g}" if lt is not None else ""
+    def f(x: float) -> str:
+        return str(x) if isinstance(x, int) else f"{x:g}"
+
+    lo = f">= {f(ge)}" if ge is not None else f"> {f(gt)}" if gt is not None else ""
+    hi = f"<= {f(le)}" if le is not None else f"< {f(lt)}" if lt is not None else ""
     return " and ".join(x for x in (lo, hi) if x)
 
 

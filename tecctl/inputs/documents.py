@@ -11,7 +11,7 @@ from __future__ import annotations
 import codecs
 from typing import Any
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 
 from tecctl.inputs import MAX_DURATION_S, MAX_ITEMS, SEED_MAX, TEMP_RANGE
 from tecctl.inputs.schema import (
@@ -166,7 +166,7 @@ class ScenarioDoc(Doc):
     duration: Number(gt=0.0, le=MAX_DURATION_S)  # type: ignore[valid-type]
     initial_tc: Temperature | None = None
     setpoints: list[list[Any]]
-    disturbances: list[DisturbanceDoc] = []
+    disturbances: list[DisturbanceDoc] = Field(default_factory=list)
 
     @model_validator(mode="after")
     def _setpoints(self) -> ScenarioDoc:
@@ -210,7 +210,7 @@ class SpecDoc(Doc):
     name: Name | None = None
     description: Text = ""
     fit: FitChecksDoc = FitChecksDoc()
-    physical: dict[str, Window(ge=-1e9, le=1e9)] = {}  # type: ignore[valid-type]
+    physical: dict[str, Window(ge=-1e9, le=1e9)] = Field(default_factory=dict)  # type: ignore[valid-type]
     closed_loop: ClosedLoopDoc | None = None
 
 
@@ -235,7 +235,7 @@ class AsciiTableDoc(Doc):
     reply_terminator: Text = "\n"
     encoding: Any = "ascii"
     commands: dict[str, Text]
-    errors: dict[str, Text] = {}
+    errors: dict[str, Text] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _encoding_and_codes(self) -> AsciiTableDoc:
@@ -273,7 +273,7 @@ class VerificationDoc(Doc):
     step_k: Number(ge=-100.0, le=100.0)  # type: ignore[valid-type]
     hold_s: Number(ge=0.0, le=MAX_DURATION_S)  # type: ignore[valid-type]
     criteria: dict[str, Any]
-    tries: list[VerifyTryDoc] = []
+    tries: list[VerifyTryDoc] = Field(default_factory=list)
     passed: Bool | None = None
 
 
@@ -290,7 +290,7 @@ class GainsDoc(Doc):
     derivative_tau_s: Number(ge=0.0, le=1e6)  # type: ignore[valid-type]
     tracking_time_s: Number(gt=0.0, le=1e6)  # type: ignore[valid-type]
     fopdt: FopdtDoc
-    test: dict[str, Any] = {}
+    test: dict[str, Any] = Field(default_factory=dict)
     limit_a: Number(gt=0.0, le=100.0) = 1.5  # type: ignore[valid-type]
     verification: VerificationDoc | None = None
     searched: GainsDoc | None = None

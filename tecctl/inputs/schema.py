@@ -12,14 +12,15 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError, mo
 from tecctl.errors import ConfigError, TecctlError
 from tecctl.inputs import MAX_ITEMS, MAX_TEXT, check_number
 
-def Number(*, ge: float | None = None, gt: float | None = None, le: float | None = None,  # noqa: N802
+
+def Number(*, ge: float | None = None, gt: float | None = None, le: float | None = None,
            lt: float | None = None, why: str | None = None) -> Any:
     """The annotated type of a finite float within bounds (TOML ints are numbers too)."""
     return Annotated[float, BeforeValidator(
         lambda v: float(check_number(v, ge=ge, gt=gt, le=le, lt=lt, why=why)))]
 
 
-def Integer(*, ge: int | None = None, le: int | None = None, why: str | None = None) -> Any:  # noqa: N802
+def Integer(*, ge: int | None = None, le: int | None = None, why: str | None = None) -> Any:
     """The annotated type of an integer within bounds (``1e9`` and ``7.0`` are not integers)."""
     return Annotated[int, BeforeValidator(
         lambda v: int(check_number(v, ge=ge, le=le, integer=True, why=why)))]
@@ -58,7 +59,7 @@ def _list(v: Any, lo: int = 0, hi: int = MAX_ITEMS) -> list[Any]:
     return v
 
 
-def NumberList(*, lo: int = 1, hi: int = MAX_ITEMS, **bounds: Any) -> Any:  # noqa: N802
+def NumberList(*, lo: int = 1, hi: int = MAX_ITEMS, **bounds: Any) -> Any:
     """A list of ``lo``..``hi`` finite numbers within ``bounds``."""
     def check(v: Any) -> list[float]:
         out = []
@@ -71,7 +72,7 @@ def NumberList(*, lo: int = 1, hi: int = MAX_ITEMS, **bounds: Any) -> Any:  # no
     return Annotated[list[float], BeforeValidator(check)]
 
 
-def Window(*, ordered: bool = True, **bounds: Any) -> Any:  # noqa: N802
+def Window(*, ordered: bool = True, **bounds: Any) -> Any:
     """``[low, high]``: two finite numbers within ``bounds``, low <= high."""
     def check(v: Any) -> tuple[float, float]:
         if not isinstance(v, list) or len(v) != 2:
@@ -83,7 +84,7 @@ def Window(*, ordered: bool = True, **bounds: Any) -> Any:  # noqa: N802
     return Annotated[tuple[float, float], BeforeValidator(check)]
 
 
-def OneOf(choices: tuple[str, ...] | list[str], what: str = "") -> Any:  # noqa: N802
+def OneOf(choices: tuple[str, ...] | list[str], what: str = "") -> Any:
     """Text that must be one of ``choices``."""
     def check(v: Any) -> str:
         if not isinstance(v, str) or v not in choices:
