@@ -140,11 +140,11 @@ class TuneResult:
     def load(cls, path: str | Path, require_verified: bool = True) -> TuneResult:
         """Read a gains file; unless ``require_verified`` is False, one whose gains did not pass
         their closed-loop check (or were never checked) is a ConfigError naming the fix."""
-        from tecctl.inputs import read_json
+        from tecctl.inputs import MAX_FILE_BYTES, read_json
         from tecctl.inputs.documents import GainsDoc
         from tecctl.inputs.schema import validate
 
-        d = read_json(path, "gains file")
+        d = read_json(path, "gains file", limit=MAX_FILE_BYTES)
         if not isinstance(d, dict):
             raise ConfigError(f"{path}: not a `tecctl tune` gains file")
         validate(GainsDoc, d, f"{path}: not a valid `tecctl tune` gains file")

@@ -72,16 +72,17 @@ def parse_toml(text: str, source: str, how: str = "malformed TOML") -> dict[str,
         raise ConfigError(f"{source}: {how} ({exc})") from None
 
 
-def read_json(path: str | Path, what: str, error: type[TecctlError] = ConfigError) -> Any:
-    """``path`` parsed as JSON (UTF-8, at most 64 MiB: a log's or a model's meta holds its
-    history); malformed JSON is ``"{path}: malformed JSON (...)"``."""
+def read_json(path: str | Path, what: str, error: type[TecctlError] = ConfigError,
+              limit: int = 64 * MAX_FILE_BYTES) -> Any:
+    """``path`` parsed as JSON (UTF-8, at most ``limit`` bytes: by default 64 MiB, as a log's
+    or a model's meta holds its history); malformed JSON is ``"{path}: malformed JSON (...)"``."""
     p = Path(path)
     try:
         raw = p.read_bytes()
     except OSError as exc:
         raise error(f"{p}: cannot read the {what} ({exc.strerror or exc})") from None
-    if len(raw) > 64 * MAX_FILE_BYTES:
-        raise error(f"{p}: {what} is {len(raw)} bytes, at most {64 * MAX_FILE_BYTES} are read")
+    if len(raw) > limit:
+        raise error(f"{p}: {what} is {len(raw)} bytes, at most {limit} are read")
     try:
         return json.loads(raw.decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

@@ -50,7 +50,7 @@ MAX_PROFILE_SAMPLES = 50_000_000
 
 
 def _kind(v: Any) -> Any:
-    if v not in WAVEFORM_PARAMS:
+    if not isinstance(v, str) or v not in WAVEFORM_PARAMS:
         raise ValueError(f"unknown waveform {v!r}; choose from {', '.join(WAVEFORM_PARAMS)}")
     return v
 
@@ -69,7 +69,7 @@ class RunDoc(Doc):
 
     kind: Any = None
     duration: Any = None
-    initial_tc: Temperature | None = None
+    initial_tc: Temperature | None = None  # type: ignore[valid-type]
     levels: NumberList(ge=-100.0, le=100.0) | None = None  # type: ignore[valid-type]
     at: Number(ge=0.0, le=MAX_DURATION_S) | None = None  # type: ignore[valid-type]
     offset: Amps | None = None  # type: ignore[valid-type]
@@ -164,7 +164,7 @@ class ScenarioDoc(Doc):
     name: Name | None = None
     description: Text = ""
     duration: Number(gt=0.0, le=MAX_DURATION_S)  # type: ignore[valid-type]
-    initial_tc: Temperature | None = None
+    initial_tc: Temperature | None = None  # type: ignore[valid-type]
     setpoints: list[list[Any]]
     disturbances: list[DisturbanceDoc] = Field(default_factory=list)
 

@@ -230,7 +230,10 @@ def find_models(path: str | Path) -> dict[str, Path]:
     """``{variant: model dir}`` for a model directory or a ``--model both`` directory."""
     p = Path(path)
     if (p / META).is_file():
-        return {str(json.loads((p / META).read_text()).get("variant")): p}
+        from tecctl.inputs import read_json
+
+        meta = read_json(p / META, "model metadata")
+        return {str(meta.get("variant") if isinstance(meta, dict) else None): p}
     found = {v: p / v for v in VARIANTS if (p / v / META).is_file()}
     if not found:
         raise ConfigError(f"{p}: no tecctl model here (neither {META} nor pinn/, physfeat/, nn/)")
