@@ -297,3 +297,31 @@ def test_control_log_names_an_unexpected_error(tmp_path: Path, monkeypatch: pyte
     meta, rows = read_log(tmp_path / "log")
     assert not meta["complete"] and len(rows) == 39
     assert meta["end_reason"] == "unexpected RuntimeError: controller bug"
+
+
+def test_control_survives_a_can_delay_at_1_5_s(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                               ) -> None:
+    """The issue's case: a CAN status gap (``delay@1.5s``, by the emulator's clock) in the middle
+    of a 3 s ``tecctl control`` run is survived as ``excite`` survives it: a driver error (exit
+    3) in one line, the output off, the samples before it kept in an incomplete log."""
+    scenario = SCENARIO.replace("duration = 1.5", "duration = 3.0")
+    with emulated("can", ["delay@1.5s"], monkeypatch) as rig:
+        (tmp_path / "scenario.toml").write_text(scenario)
+        result = CliRunner().invoke(app, [
+            "control", "-c", "pid", "--driver", "can", *rig.cli_options, "--timeout", "0.1",
+            "-s", str(tmp_path / "scenario.toml"), "--preroll", "0", "--log",
+            str(tmp_path / "log"), "--db", "none"])
+        off = output_ends_off(rig)
+        fired = rig.board.faults.fired
+    out = result.output
+    assert result.exit_code == DRIVER, out
+    assert "Traceback" not in out and fired == ["delay"]
+    assert off, "the board's output was left on"
+    errors = [line for line in out.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "no fresh status" in errors[0], out
+    meta, rows = read_log(tmp_path / "log")
+    assert not meta["complete"] and "no fresh status" in meta["end_reason"]
+    assert meta["n_samples"] == len(rows)
+    # the gap opens ~1.5 s after the emulator starts: the rows before it are all there
+    assert 100 <= len(rows) < 300
+    assert [round(float(r["t_s"]) * 100) for r in rows] == list(range(len(rows)))
