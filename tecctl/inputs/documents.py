@@ -190,7 +190,7 @@ class ScenarioDoc(Doc):
 
 # ---------------------------------------------------------------------------- acceptance spec
 class FitChecksDoc(Doc):
-    min_validation_r2: Number(ge=-1e6, le=1.0) | None = None  # type: ignore[valid-type]
+    min_validation_r2: Number(ge=-1e6, le=1e6) | None = None  # type: ignore[valid-type]
     max_greybox_rmse_mk: Number(gt=0.0, le=1e6) | None = None  # type: ignore[valid-type]
     greybox_validated: Bool = False
 
