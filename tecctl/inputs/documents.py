@@ -211,6 +211,9 @@ class SpecDoc(Doc):
     description: Text = ""
     fit: FitChecksDoc = FitChecksDoc()
     physical: dict[str, Window(ge=-1e9, le=1e9)] = Field(default_factory=dict)  # type: ignore[valid-type]
+    #: the combined (T²) checks: their shapes and numbers are checked by
+    #: :func:`tecctl.acceptance.combined.parse_combined`
+    combined: dict[str, dict[str, Any]] = Field(default_factory=dict)
     closed_loop: ClosedLoopDoc | None = None
 
 
@@ -277,6 +280,22 @@ class VerificationDoc(Doc):
     passed: Bool | None = None
 
 
+class ScheduleDoc(Doc):
+    """``searched-pid``'s prefilter schedule on the setpoint-change size
+    (:class:`tecctl.control.gainsearch.SearchedPid`)."""
+
+    small_k: Number(ge=0.0, le=100.0)  # type: ignore[valid-type]
+    large_k: Number(gt=0.0, le=100.0)  # type: ignore[valid-type]
+    b_large: Number(ge=0.0, le=1.0)  # type: ignore[valid-type]
+    prefilter_large_s: Number(gt=0.0, le=1e6)  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ScheduleDoc:
+        if not self.large_k > self.small_k:
+            raise ValueError("large_k must exceed small_k")
+        return self
+
+
 class GainsDoc(Doc):
     """A ``tecctl tune`` gains file (:class:`tecctl.control.tuning.TuneResult`)."""
 
@@ -294,7 +313,8 @@ class GainsDoc(Doc):
     limit_a: Number(gt=0.0, le=100.0) = 1.5  # type: ignore[valid-type]
     verification: VerificationDoc | None = None
     searched: GainsDoc | None = None
-    prefilter_s: Number(ge=0.0, le=1e6) | None = None  # type: ignore[valid-type]
+    prefilter_s: Number(gt=0.0, le=1e6) | None = None  # type: ignore[valid-type]
+    schedule: ScheduleDoc | None = None
 
 
 # ---------------------------------------------------------------------- files tecctl writes
