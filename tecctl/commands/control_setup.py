@@ -50,17 +50,14 @@ def estimator_json(resources: Any) -> dict[str, Any]:
 
 
 def check_model_needs(names: list[str], model: Path | None, estimator: str | None) -> None:
-    """Without ``--model``, a controller that needs a fitted model is a ConfigError naming the
-    option — raised before any driver is opened (the gains and the oracle are not from it)."""
-    from tecctl.control.registry import GAINS, ORACLE, describe_need, requirements
+    """Without ``--model``, a single controller that needs a fitted model is the ConfigError of
+    :func:`~tecctl.control.resources.load_model_resources` — raised before any driver is opened.
+    (A ``--compare`` keeps going: its rows fail one by one.)"""
+    from tecctl.control.registry import requirements
+    from tecctl.control.resources import load_model_resources
 
-    if model is not None:
-        return
-    for name in names:
-        need = requirements([name], estimator) - {GAINS, ORACLE}
-        if need:
-            how = "; ".join(describe_need(n) for n in sorted(need))
-            raise ConfigError(f"controller {name!r} needs {how}")
+    if model is None and len(names) == 1:
+        load_model_resources(requirements(names, estimator), None, estimator)
 
 
 def controller_resources(names: list[str], model: Path | None, estimator: str | None,
