@@ -95,7 +95,9 @@ def test_fast_run_writes_the_report_and_resumes(tmp_path: Path) -> None:
         for c in names:
             assert any(ln.startswith(f"| {fam} | `{c}` |") for ln in table), (fam, c)
     goals = text.split("## Goals")[1].split("##")[0]
-    assert goals.count("| yes |") + goals.count("| NO |") == 8
+    # the seven goals, the tune check, and the gain search's own
+    assert goals.count("| yes |") + goals.count("| NO |") == 9
+    assert "`searched-pid` runs settle" in goals
     assert (report.parent / "robustness_reference.png").stat().st_size > 1000
     # the reference the report quotes is the one cached for the module
     bound = json.loads((runs / "paper__SN0001__bound.json").read_text())
