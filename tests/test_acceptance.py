@@ -375,7 +375,7 @@ def test_combined_spec_parsing(tmp_path: Path) -> None:
         with pytest.raises(ConfigError, match=says):
             load_spec(p)
     p.write_text('name = "x"\ncombined = 3\n')
-    with pytest.raises(ConfigError, match="combined: .*(dictionary|table of tables)"):
+    with pytest.raises(ConfigError, match=r"combined: .*(dictionary|table of tables)"):
         load_spec(p)
 
 
