@@ -57,7 +57,12 @@ from tecctl.control.plantcontrols import PlantControls
 from tecctl.control.registry import GAINS, ControllerResources, ControllerSpec, register
 from tecctl.control.scenarios import Scenario
 from tecctl.control.tuning import TuneResult, Verification, VerifyTry
-from tecctl.control.verify import OSC_HALF_CYCLES, oscillation_half_cycles, score_try
+from tecctl.control.verify import (
+    OSC_HALF_CYCLES,
+    change_segments,
+    oscillation_half_cycles,
+    score_try,
+)
 from tecctl.errors import ConfigError, LimitTrip
 
 #: the setpoint changes of one trial, relative to the tuning setpoint (K)
@@ -146,21 +151,16 @@ class Trial:
 def trial_cost(t: np.ndarray, y: np.ndarray, u: np.ndarray, scen: Scenario,
                max_overshoot_k: float) -> tuple[float, dict[str, float]]:
     """The objective of one trial (``t``, ``y`` the scored cold side, ``u`` the current: shape
-    (n,)): worst settling (s) plus penalties; and what went into it."""
+    (n,)): mean settling over the changes (s) plus penalties; and what went into it."""
     e = y - scen.setpoint_array(t)
-    ends = [ts for ts, _ in scen.setpoints[2:]] + [scen.duration]
     settle, over, pp, osc, ripple = [], [], [], [], []
-    prev = scen.setpoints[0][1]
-    for (ts, v), end in zip(scen.setpoints[1:], ends, strict=True):
-        m = (t >= ts) & (t < end)
+    for step, m, tail in change_segments(t, scen, TAIL_S):
         settle.append(_settle(t[m], e[m], BAND_K))
-        over.append(max(0.0, float(np.max(np.sign(v - prev) * e[m]))) if v != prev else 0.0)
-        tail = m & (t >= end - TAIL_S)
+        over.append(max(0.0, float(np.max(np.sign(step) * e[m]))))
         pp.append(float(np.ptp(e[tail])))
         osc.append(oscillation_half_cycles(e[tail]))
         ripple.append(float(np.std(u[tail])))
-        prev = v
-    hold = float(ends[0] - scen.setpoints[1][0])
+    hold = float(scen.setpoints[2][0] - scen.setpoints[1][0])
     each = [hold * 3.0 if math.isnan(s) else s for s in settle]
     worst = max(each)
     cost = (float(np.mean(each)) + 0.5 * 1e3 * max(0.0, max(over) - max_overshoot_k)

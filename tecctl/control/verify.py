@@ -70,6 +70,19 @@ def oscillation_half_cycles(e: np.ndarray, band: float = BAND_K) -> int:
     return sum(int(np.max(np.abs(seg)) > band) for seg in np.split(e, cuts) if seg.size)
 
 
+def change_segments(t: np.ndarray, scen: Scenario, tail_s: float
+                    ) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Per setpoint change of ``scen``: (its step in K, the mask of ``t`` (shape (n,)) from the
+    change to the next one or the end, the mask of that segment's last ``tail_s``)."""
+    ends = [ts for ts, _ in scen.setpoints[2:]] + [scen.duration]
+    out, prev = [], scen.setpoints[0][1]
+    for (ts, v), end in zip(scen.setpoints[1:], ends, strict=True):
+        m = (t >= ts) & (t < end)
+        out.append((v - prev, m, m & (t >= end - tail_s)))
+        prev = v
+    return out
+
+
 def score_try(t: np.ndarray, tc: np.ndarray, scen: Scenario, criteria: dict[str, float]
               ) -> tuple[dict[str, Any], list[str]]:
     """Metrics of one check run (``t``, ``tc``: shape (n,)) and the criteria it fails."""
@@ -79,17 +92,11 @@ def score_try(t: np.ndarray, tc: np.ndarray, scen: Scenario, criteria: dict[str,
     e = tc - scen.setpoint_array(t)
     failures: list[str] = []
     settles, overs, osc, pps = [], [], [], []
-    bounds = [ts for ts, _ in scen.setpoints[1:]] + [scen.duration]
-    prev = scen.setpoints[0][1]
-    for (ts, v), end in zip(scen.setpoints[1:], bounds[1:], strict=True):
-        m = (t >= ts) & (t < end)
-        step = v - prev
+    for step, m, tail in change_segments(t, scen, criteria["osc_window_s"]):
         settles.append(_settle(t[m], e[m], BAND_K))
         overs.append(max(0.0, float(np.max(np.sign(step) * e[m]))))
-        tail = m & (t >= end - criteria["osc_window_s"])
         osc.append(oscillation_half_cycles(e[tail]))
         pps.append(float(np.ptp(e[tail])))
-        prev = v
     worst = max(settles) if not any(map(math.isnan, settles)) else math.nan
     metrics.update(settling_each_s=settles, overshoot_each_mk=[1e3 * o for o in overs],
                    settling_worst_s=worst, osc_half_cycles=osc,
