@@ -333,9 +333,10 @@ class AutotunedPid(Controller):
         self.tuning = tuning
         self.pid = tuning.make_pid()
         self.b = float(tuning.setpoint_weight)
-        self.ti = tuning.kp / tuning.ki if tuning.ki > 0 else math.inf
-        if tuning.prefilter_s is not None:  # a searched tuning's own prefilter time
-            self.ti = tuning.prefilter_s
+        # the prefilter's time constant: Ti (the exact equivalent of the weight b), or a searched
+        # tuning's own
+        self.prefilter_s = (tuning.prefilter_s if tuning.prefilter_s is not None
+                            else tuning.kp / tuning.ki if tuning.ki > 0 else math.inf)
         self.r_f = 0.0
 
     def reset(self, measurement: float, current: float) -> None:
@@ -343,7 +344,7 @@ class AutotunedPid(Controller):
         self.pid.reset(current)
 
     def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
-        a = math.exp(-dt / self.ti) if math.isfinite(self.ti) else 1.0
+        a = math.exp(-dt / self.prefilter_s) if math.isfinite(self.prefilter_s) else 1.0
         self.r_f = a * self.r_f + (1.0 - a) * setpoint
         r_w = self.b * setpoint + (1.0 - self.b) * self.r_f
         u = float(self.pid.update(r_w, measurement, dt))

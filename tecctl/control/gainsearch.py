@@ -306,13 +306,13 @@ class SearchedPid(AutotunedPid):
 
     def __init__(self, tuning: TuneResult) -> None:
         super().__init__(tuning)
-        self._small = (self.b, self.ti)
+        self._small = (self.b, self.prefilter_s)
         self._r_last: float | None = None
 
     def reset(self, measurement: float, current: float) -> None:
         super().reset(measurement, current)
         self._r_last = None
-        self.b, self.ti = self._small
+        self.b, self.prefilter_s = self._small
 
     def update(self, setpoint: float, measurement: float, current: float, dt: float) -> float:
         sch = self.tuning.schedule
@@ -321,7 +321,7 @@ class SearchedPid(AutotunedPid):
                         / (sch["large_k"] - sch["small_k"]), 0.0), 1.0)
             b0, t0 = self._small
             self.b = b0 + w * (sch["b_large"] - b0)
-            self.ti = math.exp(math.log(t0) + w * (math.log(sch["prefilter_large_s"])
+            self.prefilter_s = math.exp(math.log(t0) + w * (math.log(sch["prefilter_large_s"])
                                                    - math.log(t0)))
         self._r_last = setpoint
         return super().update(setpoint, measurement, current, dt)
