@@ -75,17 +75,22 @@ max_settling_s = 30.0
 """
 
 
-def golden(family: str, serial: str, work: str) -> dict[str, float | None]:
+def golden(family: str, serial: str, work: str) -> dict[str, float | None] | None:
+    """One golden module's physical measurements; None when its sweep tripped a safety limit
+    (the laser-safe window): a module the calibration cannot sweep is no golden module."""
     from tecctl.acceptance.physical import measure
     from tecctl.acceptance.simsweep import simulated_sweep
-    from tecctl.errors import LogError
+    from tecctl.errors import LimitTrip, LogError
     from tecctl.log import load_log
 
     where = Path(work) / family / serial
     try:  # a complete sweep from an earlier run of this script (same --work) is reused
         return measure(load_log(where))
     except LogError:
-        return measure(simulated_sweep(family, serial, where))
+        try:
+            return measure(simulated_sweep(family, serial, where))
+        except LimitTrip:
+            return None
 
 
 def window(values: list[float], key: str) -> tuple[float, float]:
@@ -156,19 +161,24 @@ def main() -> None:
     serials = [f"SN{9001 + k}" for k in range(args.golden)]
     with ProcessPoolExecutor(args.jobs) as pool:
         futures = {(f, s): pool.submit(golden, f, s, work) for f in families for s in serials}
-        measured = {key: fut.result() for key, fut in futures.items()}
+        swept = {key: fut.result() for key, fut in futures.items()}
+    measured = {key: m for key, m in swept.items() if m is not None}
     joined: dict[str, tuple[float, float]] = {}
     for fam in families:
+        used = [s for s in serials if (fam, s) in measured]
+        tripped = [s for s in serials if (fam, s) not in measured]
         windows: dict[str, tuple[float, float]] = {}
         for key in MEASUREMENTS:
-            vals = [measured[fam, s][key] for s in serials]
+            vals = [measured[fam, s][key] for s in used]
             if any(v is None or not math.isfinite(v) for v in vals):
                 continue  # not measurable on this family: no window
             windows[key] = window([float(v) for v in vals if v is not None], key)
             lo, hi = joined.get(key, windows[key])
             joined[key] = (min(lo, windows[key][0]), max(hi, windows[key][1]))
-        combined = combined_checks([measured[fam, s] for s in serials])
-        desc = (f"{fam}: golden modules {serials[0]}-{serials[-1]}, mean ± max({K_SD:g} sd, "
+        combined = combined_checks([measured[fam, s] for s in used])
+        skipped = (f" ({', '.join(tripped)} excluded: the calibration sweep tripped the "
+                   "laser-safe window)" if tripped else "")
+        desc = (f"{fam}: golden modules {serials[0]}-{serials[-1]}{skipped}, mean ± max({K_SD:g} sd, "
                 f"{100 * REL_FLOOR:g} %); Hotelling T² of {', '.join(combined) or 'no group'} "
                 f"at {FALSE_REJECT:g} false rejects per module")
         (args.out / f"{fam}.toml").write_text(toml_spec(fam, desc, windows, combined))

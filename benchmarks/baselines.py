@@ -209,6 +209,23 @@ def with_rmse(bracket: dict[str, Any], duration_s: float) -> dict[str, Any]:
 
 
 # -- report -------------------------------------------------------------------------------------
+#: a step's settling counts only when the band then holds this long before the record ends
+#: (control.md's rule); otherwise the cell says so
+HOLD_S = 10.0
+
+
+def step_settling(r: dict[str, Any]) -> str:
+    """A step run's ±10 mK settling cell under the HOLD_S rule (the step scenario's record)."""
+    v = r.get("settling_s")
+    step = load_scenario("step")
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "not settled within the record"
+    held = step.duration - step.setpoints[-1][0] - float(v)
+    if held < HOLD_S:
+        return f"not settled within the record ({float(v):.2f} s, then {held:.1f} s inside)"
+    return f(v)
+
+
 def f(v: Any, nd: int = 2) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
@@ -231,6 +248,19 @@ def ratio(a: Any, b: Any) -> float:
     return float(a) / float(b)
 
 
+def under_lower_bound(runs: dict[Any, Any], preset: str, bracket: dict[str, Any]) -> str:
+    """How far this preset's step runs come in under the RMSE lower bound (a sentence)."""
+    lower = bracket.get("rmse_lower_mk")
+    rmses = [r["rmse_mk"] for c in CONTROLLERS
+             if (r := runs.get((preset, "step", FIT_ON, c))) is not None]
+    if lower is None or not rmses or not lower > 0:
+        return "no step run to compare"
+    worst = min(rmses) / lower - 1.0
+    if worst >= 0:
+        return "no step run here does"
+    return f"the furthest step run here is {100 * -worst:.2g} % under it"
+
+
 def write_report(out: Path) -> None:
     runs = load_runs(out)
     bounds = {p: json.loads((out / "runs" / f"{p}__bounds.json").read_text())
@@ -243,7 +273,9 @@ def write_report(out: Path) -> None:
          f"gains are fitted/tuned on module {FIT_ON} (surrogates and grey-box: `tecctl fit "
          "--budget 20% --model both`, paper on the `calibration` sweep, butterfly on "
          "`calibration-small`; autotune: relay test + AMIGO, `tecctl tune`). `mpc-oracle` uses "
-         "the true module parameters and is for the bounds study only. The issue-8 goals "
+         "the true module parameters and is for the bounds study only. A step's settling "
+         f"counts only when the band then holds ≥ {HOLD_S:.0f} s before the record ends "
+         "(control.md's rule). The issue-8 goals "
          f"below are scored for **`{BEST}`** (EKF state with innovation-adaptive process "
          "noise, the board's current offset planned around, linearised move-blocked QP); "
          "`mpc-fixed-q` is the same MPC with the estimators' default fixed noise (3e-3 W/√s), "
@@ -269,7 +301,8 @@ def write_report(out: Path) -> None:
                 if r is None:
                     L.append(f"| {c} | (not run) |||||||")
                     continue
-                L.append(f"| {c} | {f(r.get(sk))} | {f(r['rmse_mk'], 1)} | "
+                cell = step_settling(r) if sc == "step" else f(r.get(sk))
+                L.append(f"| {c} | {cell} | {f(r['rmse_mk'], 1)} | "
                          f"{f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
                          f"{f(r.get('overshoot_mk'), 1)} | {f(r.get('peak_dev_mk'), 1)} | "
                          f"{f(r.get('recovery_s'))} | {f(r['compute_p50_ms'], 3)} / "
@@ -305,7 +338,8 @@ def write_report(out: Path) -> None:
                      "setpoint, so its error energy over the run's duration is a lower bound on "
                      "any controller's RMSE (computed from an exactly settled start; a run whose "
                      "sensor-noise offset at the step happens to point toward the target can come "
-                     "in ~0.01 % under it); the upper end is the dead-beat law's RMSE.")
+                     f"in under it: {under_lower_bound(runs, preset, b['step']['bracket'])}); "
+                     "the upper end is the dead-beat law's RMSE.")
         if "disturbance" in b:
             L.append("\nDisturbance bound: the least peak |e| after the +0.4 A pulse when the "
                      "controller can first act one period after its onset (the readback shows it "
@@ -331,7 +365,9 @@ def write_report(out: Path) -> None:
                 r = runs.get((preset, sc, mod, c))
                 if r is None:
                     continue
-                L.append(f"| {sc} on {mod} | {c} | {f(r.get('settling_s'))} | {f(r['rmse_mk'], 1)} "
+                cell = step_settling(r) if sc in ("step", "step+ambient") else \
+                    f(r.get("settling_s"))
+                L.append(f"| {sc} on {mod} | {c} | {cell} | {f(r['rmse_mk'], 1)} "
                          f"| {f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
                          f"{f(r.get('overshoot_mk'), 1)} | {f(r.get('peak_dev_mk'), 1)} |")
             if sc == "step" and mod == RUN_ON:

@@ -9,8 +9,9 @@ tracking, disturbance) against the same simulated module, and writes the whole `
 (header included: Table 4 side by side with the paper for the paper's four controllers, tecctl's
 additions as their own rows, an ablation of what each addition buys, the headline ratios, the
 fixed PID on the nominal plant, per-cycle compute and wall times), ``results.json`` and one
-Fig. 5-7 style PNG per scenario. The hybrids' free constants are tuned on SN1001-SN1004
-(``benchmarks/tune_hybrid.py``); the header prints where the ones in hybrid.py were chosen. ``--fast``: a capped sweep,
+Fig. 5-7 style PNG per scenario. The hybrids' free constants are tuned by
+``benchmarks/tune_hybrid.py`` on modules no report evaluates; the header prints where the ones
+in hybrid.py were chosen (``CONSTANTS_CHOSEN_ON``). ``--fast``: a capped sweep,
 20 training epochs, no grey-box, short records and three controllers, for the test suite (the structure of
 the report, not its numbers).
 """
@@ -42,6 +43,7 @@ from tecctl.control.hybrid import (
     ReferenceModel,
     SurrogateRateModel,
     blend_weights,
+    paper_hybrid,
 )
 from tecctl.control.loop import LoopResult, run_closed_loop
 from tecctl.control.metrics import BAND_K
@@ -72,6 +74,8 @@ SCENARIOS = ["step", "tracking", "disturbance"]
 #: the step record: the paper's Fig. 5 is 60 s; ours runs long enough that the slowest
 #: controller compared (the fixed PID, ±10 mK) can be seen holding the band
 STEP_RECORD_S = 125.0
+#: the paper's step record (Fig. 5)
+PAPER_STEP_RECORD_S = 60.0
 #: a settling or recovery time counts only if the band then holds this long before the next event
 #: or the end of the record; otherwise the row says "not settled within the record"
 HOLD_S = 10.0
@@ -157,6 +161,20 @@ def saturation(res: LoopResult) -> dict[str, float]:
     return {"u_max_a": float(np.max(np.abs(res.current))), "u_limit_s": float(at_limit.sum() * dt)}
 
 
+def tuning_set_note(module: str) -> str:
+    """Which modules the committed ``tune_hybrid.py`` run tuned on, against the one evaluated
+    here (from benchmarks/reports/tune_hybrid.json, the run hybrid.py's constants come from)."""
+    path = Path(__file__).resolve().parent / "reports" / "tune_hybrid.json"
+    try:
+        tuned = list(json.loads(path.read_text())["modules"])
+    except (OSError, ValueError, KeyError):
+        return f"(no committed tuning run at {path.name}: the tuning set is not known here)."
+    if module in tuned:
+        return (f"**the module this report evaluates, {module}, is one of the tuning modules "
+                f"({', '.join(tuned)})**.")
+    return f"the tuning modules ({', '.join(tuned)}) do not include {module}, the module evaluated here."
+
+
 def sv(v: float, unit: str = "") -> str:
     """A settling/recovery cell under the report's rule."""
     return NOT_SETTLED if math.isnan(v) else f"{v:.1f}{unit}"
@@ -185,7 +203,15 @@ def ablation_controllers(pinn: Any) -> dict[str, Any]:
     pt, pd = PAPER_TRAJECTORY, PULL_DEFAULTS
     traj = {"tau_s": pd["tau_s"], "max_rate_ks": pd["max_rate_ks"]}
     del pt  # the paper's row is the registered pinn+pid
+    def as_is() -> HybridController:
+        # the surrogate's central-difference output inverted as it is (Eq. 5 read literally),
+        # instead of the future half-slope the registered pinn+pid inverts
+        m = model()
+        m.central = False
+        return paper_hybrid(m, "a0")
+
     return {
+        "pinn+pid, ŷ inverted as is (no future-half correction)": as_is,
         "pinn+pid (the paper's)": "pinn+pid",
         "+ PID and blend on the trajectory error r_f − T": lambda: HybridController(
             model(), "a1", reference=ReferenceModel(**traj), inverter=BisectionInverter()),
@@ -340,11 +366,13 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
     L.append("The rows `pid`, `is-pid`, `nn+pid`, `pinn+pid` are the paper's algorithms "
              "(section 3.3: the surrogate inverted by bounded bisection for the slope of the "
              "setpoint trajectory, the paper's blend on the setpoint error, integral separation "
-             "in the PID). The rows below the rule are tecctl's additions, not in the paper. "
+             "in the PID), except that the inversion asks for the future half of the "
+             "surrogate's central-difference slope (ablation, first two rows). The rows below the rule are tecctl's additions, not in the paper. "
              "Free constants (the paper gives no trajectory; the pull is ours): trajectory of the "
              f"paper's hybrids {PAPER_TRAJECTORY}; `+pull` {PULL_DEFAULTS}; chosen on "
-             f"{CONSTANTS_CHOSEN_ON} (`benchmarks/tune_hybrid.py` tunes them on SN1001-SN1004, "
-             "modules no report evaluates).\n")
+             f"{CONSTANTS_CHOSEN_ON}; {tuning_set_note(args.module)} The paper gives no "
+             "integral-separation band; ours is "
+             f"±{Gains().separation_band_k:g} K (`Gains.separation_band_k`, not tuned).\n")
     paper_rows = [n for n in names if n in PAPER_CONTROLLERS]
     extra_rows = [n for n in names if n not in PAPER_CONTROLLERS]
 
@@ -378,7 +406,10 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
             L.append(f"\nThe fixed PID on the **nominal** plant (the preset without module "
                      f"spread), same record: settling ±10 mK {sv(nominal['s10'], ' s')}, 2 % "
                      f"{sv(nominal['s2'], ' s')}, SS err {f(nominal['ss_error_mk'], 2)} mK (the band "
-                     f"holds {nominal['s10_hold_min']:.1f} s before the end).")
+                     f"holds {nominal['s10_hold_min']:.1f} s before the end). The nominal plant's "
+                     "parameters were searched so that this PID lands near the paper's step row "
+                     "(`benchmarks/tune_paper_preset.py --search`): this row is a calibration of "
+                     "the plant, not evidence about the controller.")
     scen = "disturbance"
     sc = scens[scen]
     L.append(f"\n## Disturbance ({sc.description}; record {sc.duration:.0f} s)\n")
@@ -395,8 +426,12 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
     rows_with_rule(render_d)
 
     L.append("\n## Ablation: what each of tecctl's additions buys (PINN, this module)\n")
-    L.append("From the paper's `pinn+pid` to tecctl's `pinn+pid+pull`, one change per row "
-             "(cumulative); the last row swaps the bisection for the one-pass grid search.\n")
+    L.append("The first row inverts the PINN's output ŷ as it is; `pinn+pid` (second row, "
+             "Table 4's) asks for the future half of its central-difference slope, 2ŷ − (T − "
+             "T(t−Δ))/Δ, the one change to the paper's algorithm in its rows (half of a central "
+             "slope is already past when the controller acts). From there to tecctl's "
+             "`pinn+pid+pull`, one change per row (cumulative); the last row swaps the bisection "
+             "for the one-pass grid search.\n")
     L.append("| variant | step SS err (mK) | step settling ±10 mK (s) | step settling 2 % (s) | "
              "tracking RMSE (mK) | tracking SS err (mK) | disturbance peak (mK) | "
              "disturbance recovery (s) |")
@@ -461,6 +496,14 @@ def write_report(path: Path, args: Any, scens: dict[str, Scenario], results: dic
     path.write_text("\n".join(L) + "\n")
 
 
+def paper_record_verdict(settling_s: float, step: Scenario) -> str:
+    """Whether the paper's step record would judge a ±10 mK settling by this report's rule."""
+    step_at = step.setpoints[1][0]
+    if not math.isnan(settling_s) and step_at + settling_s + HOLD_S <= PAPER_STEP_RECORD_S:
+        return "would judge it too"
+    return f"would not judge it (it needs {HOLD_S:.0f} s in the band before the end)"
+
+
 def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[str],
                step: Scenario, dist: Scenario) -> str:
     """The differences from the paper, with every figure taken from this run, the paper's
@@ -504,9 +547,9 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
             f"{p['s10_hold_min']:.1f} s before the end of the "
             f"{step.duration - step.setpoints[1][0]:.0f} s after the "
             "step), dominated by its slow integral (Kp/Ki ≈ "
-            f"{PAPER_KP / PAPER_KI:.0f} s); the paper's 60 s record would "
-            "not judge it. The 2 % band is the fairer comparison with the paper's "
-            f"{PAPER_T4['step']['pid'][1]:g} s.")
+            f"{PAPER_KP / PAPER_KI:.0f} s); the paper's {PAPER_STEP_RECORD_S:.0f} s record "
+            f"{paper_record_verdict(p['s10'], step)}. The 2 % band is the fairer comparison "
+            f"with the paper's {PAPER_T4['step']['pid'][1]:g} s.")
     hybrids = [h for h in ("pinn+pid", "pinn+pid+pull") if h in names]
     if "pid" in names and hybrids:
         def traj(c: dict[str, float]) -> str:
@@ -535,14 +578,18 @@ def discussion(results: dict[str, Any], ablation: dict[str, Any], names: list[st
             "implies a much smaller or shorter injection. The ratios between controllers are "
             "the comparable quantity.")
     if {"pid", "is-pid"} <= set(names):
+        ip, pp = st["is-pid"], st["pid"]
+        slower = math.isnan(ip["s2"]) or (not math.isnan(pp["s2"]) and ip["s2"] >= pp["s2"])
+        why = ("with bumpless starts the plain PID never winds up, so separating the integrator "
+               "only delays it" if slower else "separating the integrator helps here too, as in "
+               "the paper")
         out.append(
-            f"- **IS-PID against PID** (step SS err {f(st['is-pid']['ss_error_mk'], 2)} vs "
-            f"{f(st['pid']['ss_error_mk'], 2)} mK; the paper has IS-PID's step SS error "
+            f"- **IS-PID against PID** (step SS err {f(ip['ss_error_mk'], 2)} vs "
+            f"{f(pp['ss_error_mk'], 2)} mK, 2 % settling {sv(ip['s2'], ' s')} vs "
+            f"{sv(pp['s2'], ' s')}; the paper has IS-PID's step SS error "
             f"{pct(PAPER_T4['step']['is-pid'][0], PAPER_T4['step']['pid'][0])} and its settling "
             f"{pct(PAPER_T4['step']['is-pid'][1], PAPER_T4['step']['pid'][1])} against its "
-            "PID): with "
-            "bumpless starts the plain PID never winds up, so separating the integrator only "
-            "delays it.")
+            f"PID): {why}.")
     if {"nn+pid", "pinn+pid"} <= set(names):
         out.append(
             f"- **NN+PID against PINN+PID** (step SS err {f(st['nn+pid']['ss_error_mk'], 2)} vs "

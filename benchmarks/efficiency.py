@@ -370,9 +370,11 @@ def main() -> None:
       "1 thread). Data: `tecctl excite "
       f"--profile calibration --preset {args.preset}`, nominal module, {ds.n} rows, training "
       f"pool {len(pool)}, fixed validation set {len(val)} — the same data, split and validation "
-      "rows as benchmarks/reports/surrogate.md; the faithful PINN and NN are refitted in this "
-      "run." + (f" Rows merged from {', '.join(map(str, args.merge))} (earlier invocations on "
-                "the same sweep); the time above is this invocation's." if args.merge else "")
+      "rows as benchmarks/reports/surrogate.md; the faithful PINN and NN are refitted by this "
+      "script (not read from surrogate.md)." + (
+          f" Rows merged from {', '.join(map(str, args.merge))} (earlier invocations of this "
+          "script on the same sweep, split over processes by budget and seed); the time above "
+          "is this invocation's." if args.merge else "")
       + "\n")
     if args.fast:
         w("**Fast mode** (`--fast`): 2 seeds, 20 epochs, 20 L-BFGS iterations — the report's structure, "

@@ -1,8 +1,19 @@
 """The production line: modules fitted per minute at 1 and 2 workers, the 10,000-modules-a-day
 projection, and the "done when" demo (20 simulated modules swept, fitted on 3 % in parallel and
-on a Dask LocalCluster, every result recorded with its verdict, `tecctl modules list`).
+on a Dask LocalCluster, every result recorded with its verdict, `tecctl modules list`); and,
+end to end (issue 20), modules per station-hour and the stations 10,000 modules a day need, for
+the recipe and for the line flow (`--e2e-only` runs that part alone).
 
     python benchmarks/line_throughput.py --out reports/line [--modules 20] [--bench 4]
+    python benchmarks/line_throughput.py --out /tmp/e2e --e2e-only [--e2e-modules 3]
+
+End to end, per module and flow, through the CLI as on a station: `tecctl excite` (the recipe:
+`calibration`, or `calibration-small` with `--preset butterfly`; the line flow: `--profile line`,
+the probe and the designed 120 s), then `tecctl fit` at its defaults (arxk on 100 %, the grey-box
+search) with the shipped acceptance spec. A station is one board: its time per module is the
+profile's duration in real time (plus the line flow's probe: what a board spends, read from the
+log) plus the fit-and-acceptance wall time measured here. Sequential: the board waits for the fit;
+pipelined: the fit of one module runs on the station's cores while the next one sweeps.
 
 Everything goes through the `tecctl` CLI, as on a station: `tecctl excite` per module, then
 `tecctl fit runs/* --budget 3% --model pinn --workers W` (and `--cluster tcp://…`) with the
@@ -51,6 +62,96 @@ def fingerprint(db: Path) -> dict[str, object]:
         return out
 
 
+def run_cpu(cmd: list[str], env: dict[str, str], log: Path) -> tuple[int, float, float, str]:
+    """:func:`run`, and the CPU seconds (user + sys) the command's process used: what a station's
+    own cores would spend, whatever else shares this machine."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    rc, wall, out = run(cmd, env, log)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return rc, wall, cpu, out
+
+
+FLOWS = {"recipe": ["--profile", "calibration"], "line": ["--profile", "line"]}
+
+
+def end_to_end(root: Path, env: dict[str, str], log: Path, n_modules: int,
+               preset: str = "paper") -> dict[str, object]:
+    """Modules per station-hour and stations for DAY_MODULES a day, per flow (module docstring)."""
+    out: dict[str, object] = {"preset": preset, "modules": n_modules, "day_modules": DAY_MODULES}
+    for flow, profile in FLOWS.items():
+        if flow == "recipe" and preset != "paper":
+            profile = ["--profile", "calibration-small"]
+        rows = []
+        for k in range(1, n_modules + 1):
+            sn = f"SN{9000 + k:04d}"
+            sweep, model = root / "e2e" / flow / sn, root / "e2e" / flow / f"{sn}-model"
+            rc, sim_s, _ = run([*TECCTL, "excite", *profile, "--preset", preset, "--module", sn,
+                                "--out", str(sweep), "--force", "--db", "none"], env, log)
+            assert rc == 0, f"excite {flow} {sn} failed (see {log})"
+            meta = json.loads((sweep / "meta.json").read_text())
+            board_s = meta["n_samples"] * meta["sample_period_s"] + float(
+                (meta.get("probe") or {}).get("duration_s", 0.0))
+            rc, fit_wall, fit_cpu, stdout = run_cpu(
+                [*TECCTL, "fit", str(sweep), "--out", str(model), "--force", "--threads", "1",
+                 "--accept", "default", "--db", "none", "--json"], env, log)
+            assert rc in (0, 1), f"fit {flow} {sn} crashed (see {log})"
+            verdict = (json.loads(stdout).get("acceptance") or {}).get("verdict")
+            rows.append({"serial": sn, "board_s": board_s, "fit_accept_cpu_s": fit_cpu,
+                         "fit_accept_wall_s": fit_wall, "sim_s": sim_s, "verdict": verdict})
+        board = sum(r["board_s"] for r in rows) / len(rows)
+        # one core's time: the fit runs single-threaded (--threads 1) on the station's own core
+        fit = sum(r["fit_accept_cpu_s"] for r in rows) / len(rows)
+        per_hour = {"sequential": 3600.0 / (board + fit), "pipelined": 3600.0 / max(board, fit)}
+        out[flow] = {"profile": profile[1], "rows": rows, "board_s_per_module": board,
+                     "fit_accept_s_per_module": fit,
+                     "fit_accept_wall_s_per_module": sum(r["fit_accept_wall_s"] for r in rows)
+                     / len(rows), "modules_per_station_hour": per_hour,
+                     "stations_10k_day": {k: math.ceil(DAY_MODULES / (24.0 * v))
+                                          for k, v in per_hour.items()}}
+        print(f"{flow}: board {board:.0f} s + fit/accept {fit:.1f} CPU s per module: "
+              f"{per_hour['sequential']:.2f} modules/station-hour sequential "
+              f"({out[flow]['stations_10k_day']['sequential']} stations for "  # type: ignore[index]
+              f"{DAY_MODULES}/day), {per_hour['pipelined']:.2f} pipelined", flush=True)
+    return out
+
+
+def e2e_markdown(res: dict[str, object], load: float) -> str:
+    lines = ["# End-to-end line throughput: modules per station-hour (issue 20)", "",
+             f"Generated by `python benchmarks/line_throughput.py --e2e-only --e2e-modules "
+             f"{res['modules']}` ({os.cpu_count()} CPUs, 1-min load {load:.1f} when written). A "
+             "station is one board; its time per module is the profile's real-time duration (the "
+             "line flow's probe included) plus the CPU time of `tecctl fit --threads 1` (its "
+             "defaults otherwise: arxk on 100 %, the grey-box search, the shipped acceptance "
+             "spec) on one core of its own — the CPU time, not the wall time, because this "
+             "machine was shared (the wall time is in the last column). Preset "
+             f"`{res['preset']}`, {res['modules']} module(s) per flow.", "",
+             "| flow | profile | board s/module | fit + acceptance CPU s/module | "
+             "modules/station-hour (sequential / pipelined) | stations for 10,000/day "
+             "(sequential / pipelined) | verdicts | fit wall s/module (shared machine) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for flow in FLOWS:
+        r = res[flow]
+        assert isinstance(r, dict)
+        ph, st = r["modules_per_station_hour"], r["stations_10k_day"]
+        verdicts = ", ".join(str(x["verdict"]) for x in r["rows"])
+        lines.append(f"| {flow} | `{r['profile']}` | {r['board_s_per_module']:.0f} | "
+                     f"{r['fit_accept_s_per_module']:.1f} | {ph['sequential']:.2f} / "
+                     f"{ph['pipelined']:.2f} | {st['sequential']} / {st['pipelined']} | "
+                     f"{verdicts} | {r['fit_accept_wall_s_per_module']:.1f} |")
+    line = res["line"]
+    assert isinstance(line, dict)
+    board = float(line["board_s_per_module"])
+    lines += ["", "The issue's goal of <= 4 stations for 10,000 modules a day needs several "
+              "modules per station at once (its item 4, not built here): one board per station "
+              f"is bounded by the sweep itself (24 x 3600 / {board:.0f} s = "
+              f"{24 * 3600 / board:.0f} modules a day at most for the line flow, "
+              f"{math.ceil(DAY_MODULES / (24 * 3600 / board))} stations)."]
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("reports/line"))
@@ -58,12 +159,23 @@ def main() -> None:
     ap.add_argument("--bench", type=int, default=4, help="modules in the 1-vs-2-worker timing")
     ap.add_argument("--budget", default="3%")
     ap.add_argument("--model", default="pinn")
+    ap.add_argument("--e2e-modules", type=int, default=3,
+                    help="modules per flow in the end-to-end station throughput")
+    ap.add_argument("--e2e-only", action="store_true", help="run the end-to-end part only")
+    ap.add_argument("--e2e-report", type=Path,
+                    default=Path(__file__).resolve().parent / "reports" / "line_throughput.md")
     args = ap.parse_args()
     root = args.out
     shutil.rmtree(root, ignore_errors=True)
     (root / "runs").mkdir(parents=True)
     log = root / "commands.log"
     env = {**os.environ, "TECCTL_STATION": "line-bench", "COLUMNS": "120"}
+    if args.e2e_only:
+        e2e = end_to_end(root, env, log, args.e2e_modules)
+        (root / "results.json").write_text(json.dumps({"end_to_end": e2e}, indent=2) + "\n")
+        args.e2e_report.write_text(e2e_markdown(e2e, os.getloadavg()[0]))
+        print(f"wrote {args.e2e_report}")
+        return
     serials = [f"SN{k:04d}" for k in range(1, args.modules + 1)]
     res: dict[str, object] = {"cpus": os.cpu_count(), "budget": args.budget,
                               "model": args.model}
@@ -123,6 +235,7 @@ def main() -> None:
     rc, _, listing = run([*TECCTL, "modules", "list", "--db", str(db_w)], env, log)
     (root / "modules-list.txt").write_text(listing)
     print(listing, flush=True)
+    res["end_to_end"] = end_to_end(root, env, log, args.e2e_modules)
     (root / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res, indent=2))
 

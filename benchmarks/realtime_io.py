@@ -4,9 +4,17 @@ For each of MeCom over loopback TCP, MeCom over a pty, ASCII over loopback TCP a
 python-can virtual bus, the emulator runs in a *separate process* (``tecctl emulate``; CAN must
 share the process, the virtual bus does not cross processes) and the loop runs on
 :class:`tecctl.clock.MonotonicClock`, as a controller would. Reported: achieved rate, cycle
-jitter (|actual start - scheduled start|) p50/p99/max, and round-trip time per request.
+jitter (|actual start - scheduled start|) p50/p99/max, and round-trip time per request. These
+emulators carry bytes instantly (``--baud 0``): the figures are the host's and the transport's.
 
-    python benchmarks/realtime_io.py [--seconds 10] [--rate 100]
+``mecom-pty-57600-control`` is the real wire's case: ``tecctl control -c pid`` over a MeCom pty
+whose emulator paces replies as a 57,600-baud line with a 1 ms board latency would. It reports
+the period ``control`` chose (``--period auto``; the actual current read back every Nth cycle
+where that lets a faster period fit), overruns (%) and the jitter p99 against half
+that period, beside the host's floor (the empty loop at the same period, in the same run); the
+section is written to ``benchmarks/reports/realtime_io.md``.
+
+    python benchmarks/realtime_io.py [--seconds 10] [--rate 100] [--only NAME ...]
 """
 
 from __future__ import annotations
@@ -16,7 +24,9 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -99,10 +109,10 @@ def main() -> None:
     print("bare-loop", json.dumps(results["bare-loop"]), flush=True)
     cases = {
         # MeCom: 2 reads (1000, 1020) + 1 write (50001) per cycle, each a request/reply
-        "mecom-tcp": (lambda: emulate("mecom", "--tcp", "0"), MeComDriver, 3),
-        "mecom-pty": (lambda: emulate("mecom", "--pty"), MeComDriver, 3),
+        "mecom-tcp": (lambda: emulate("mecom", "--tcp", "0", "--baud", "0"), MeComDriver, 3),
+        "mecom-pty": (lambda: emulate("mecom", "--pty", "--baud", "0"), MeComDriver, 3),
         # ASCII: 2 queries per cycle (the set command has no reply)
-        "ascii-tcp": (lambda: emulate("ascii", "--tcp", "0"), AsciiDriver, 2),
+        "ascii-tcp": (lambda: emulate("ascii", "--tcp", "0", "--baud", "0"), AsciiDriver, 2),
     }
     for name, (start, cls, per_cycle) in cases.items():
         if args.only and name not in args.only:
@@ -128,6 +138,84 @@ def main() -> None:
         finally:
             emu["stop"]()
         print("can-virtual", json.dumps(results["can-virtual"]), flush=True)
+    if not args.only or "mecom-pty-57600-control" in args.only:
+        results["mecom-pty-57600-control"] = control_at_57600(args.seconds)
+        print("mecom-pty-57600-control", json.dumps(results["mecom-pty-57600-control"]),
+              flush=True)
+        write_report(results["mecom-pty-57600-control"])
+
+
+def control_at_57600(seconds: float) -> dict[str, Any]:
+    """``tecctl control -c pid`` (``--period auto``) over a 57,600-baud MeCom pty emulator in its
+    own process, and in the same run the host's floor at the chosen period and, for reference,
+    the same control at 50 ms (the period a cycle reading the current every time needs)."""
+    summary = _control_over_pty(seconds, [])
+    row = summary["controllers"]["pid"]
+    period = float(summary["period_s"])
+    floor = bare_loop(seconds, 1.0 / period)
+    ref = _control_over_pty(seconds, ["--period", "0.05"])["controllers"]["pid"]
+    return {"period_ms": 1e3 * period, "period_reason": summary["period_reason"],
+            "link_cycle_cost_ms": round(summary["link_cycle_cost_ms"], 2),
+            "current_readback_every": int(summary["current_readback_every"]),
+            "cycles": round(seconds / period), "overrun_pct": round(row["overrun_pct"], 2),
+            "jitter_ms_p50": round(row["jitter_p50_ms"], 3),
+            "jitter_ms_p99": round(row["jitter_p99_ms"], 3),
+            "jitter_p99_over_period": round(row["jitter_p99_ms"] / (1e3 * period), 4),
+            "host_floor_jitter_ms_p99": floor["jitter_ms_p99"],
+            "at_50ms_overrun_pct": round(ref["overrun_pct"], 2),
+            "at_50ms_jitter_ms_p99": round(ref["jitter_p99_ms"], 3),
+            "load_avg_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
+            "timing_warnings": row["timing_warnings"]}
+
+
+def _control_over_pty(seconds: float, extra: list[str]) -> dict[str, Any]:
+    """One ``control -c pid`` run's ``--json`` summary over a fresh 57,600-baud pty emulator."""
+    proc, where = emulate("mecom", "--pty", "--baud", "57600", "--latency-ms", "1")
+    try:
+        time.sleep(0.3)
+        with tempfile.TemporaryDirectory() as tmp:
+            scen = Path(tmp) / "step.toml"
+            scen.write_text(f'name = "rt-step"\ndescription = "realtime_io"\n'
+                            f'duration = {seconds}\ninitial_tc = 25.7\n'
+                            f'setpoints = [[0.0, 25.7], [{seconds / 4:g}, 26.0]]\n')
+            run = subprocess.run([sys.executable, "-m", "tecctl", "control", "-c", "pid",
+                                  "--driver", "mecom", "--port", where, "--no-check",
+                                  "--preroll", "0", "-s", str(scen), "--json", *extra],
+                                 capture_output=True, text=True, timeout=seconds + 60)
+    finally:
+        proc.terminate()
+        proc.wait(5)
+    if run.returncode != 0:
+        raise SystemExit(f"control failed: {run.stderr.strip()}")
+    summary: dict[str, Any] = json.loads(run.stdout)
+    return summary
+
+
+def write_report(r: dict[str, Any]) -> None:
+    ok = r["overrun_pct"] <= 1.0 and r["jitter_p99_over_period"] <= 0.5
+    path = Path(__file__).parent / "reports" / "realtime_io.md"
+    path.write_text(
+        "# A control loop over a 57,600-baud MeCom link\n\n"
+        "Written by `python benchmarks/realtime_io.py --only mecom-pty-57600-control`: "
+        "`tecctl control -c pid --period auto` over a MeCom pty emulator (its own process) "
+        "that paces each reply as a 57,600-baud 8N1 line plus 1 ms board latency would; the "
+        "host floor is the empty loop at the same period, in the same run.\n\n"
+        "| quantity | value |\n|---|---|\n"
+        f"| period chosen | {r['period_ms']:g} ms ({r['period_reason']}) |\n"
+        f"| link cost of a cycle | {r['link_cycle_cost_ms']} ms (3 transactions; 2 on a cycle "
+        f"that skips the current readback) |\n"
+        f"| current readback | every {r['current_readback_every']} cycles "
+        f"(the others report the commanded current, marked) |\n"
+        f"| cycles | {r['cycles']} |\n"
+        f"| overruns | {r['overrun_pct']} % (goal <= 1 %) |\n"
+        f"| jitter p50 / p99 | {r['jitter_ms_p50']} / {r['jitter_ms_p99']} ms |\n"
+        f"| jitter p99 / period | {r['jitter_p99_over_period']} (goal <= 0.5) |\n"
+        f"| host floor jitter p99 | {r['host_floor_jitter_ms_p99']} ms |\n"
+        f"| same run at 50 ms (the current read every cycle): overruns / jitter p99 | "
+        f"{r['at_50ms_overrun_pct']} % / {r['at_50ms_jitter_ms_p99']} ms |\n"
+        f"| host load average (1 min) / cores | {r['load_avg_1min']} / {r['cpu_count']} |\n"
+        f"| warnings | {'; '.join(r['timing_warnings']) or 'none'} |\n\n"
+        f"Goals {'met' if ok else 'NOT met'} on this run.\n")
 
 
 if __name__ == "__main__":

@@ -28,7 +28,33 @@ import numpy as np
 from tecctl.log import load_log
 from tecctl.surrogate.features import build_dataset, train_val_split
 from tecctl.surrogate.plots import efficiency_plot
+from tecctl.surrogate.schema import NET, Dense, NetSchema, Residual
 from tecctl.surrogate.train import TrainConfig, fit_surrogate
+
+#: Table 1's parameter counts (the paper)
+PAPER_T1_PARAMS = {"pinn": 76_033, "physfeat": 76_033, "nn": 75_393}
+#: section 3.2.3's text: "a four-layer fully connected network whose hidden widths are 128, 128,
+#: 128, and 64", a skip "where two consecutive layers have equal width"
+PAPER_TEXT_WIDTHS = (128, 128, 128, 64)
+
+
+def layer_note(d_in: int) -> str:
+    """Our correction net's layers (tecctl.surrogate.schema.NET) against the paper's text, both
+    parameter counts computed from the layer shapes."""
+    literal = NetSchema(stages=(*(Dense(f"h{i}", wd) for i, wd in enumerate(PAPER_TEXT_WIDTHS)),
+                                Dense("out", 1, activation=None)))
+    hidden = [d for name, d in NET.layer_dims(d_in).items() if name != "out"]
+    return ("**Layers** (`tecctl/surrogate/schema.py`): "
+            f"{len(hidden)} hidden linear layers, tanh: "
+            + " → ".join(f"{o}" for o, _ in hidden)
+            + f" (the square layers form {sum(isinstance(st, Residual) for st in NET.stages)} "
+            "residual blocks of two, h + tanh(W_b tanh(W_a h))), then a linear output: "
+            f"{NET.parameters(d_in):,} parameters on {d_in} inputs. Section 3.2.3 of the paper "
+            f"says \"four-layer\" with hidden widths {'-'.join(map(str, PAPER_TEXT_WIDTHS))}; "
+            f"taken literally that net has {literal.parameters(d_in):,} parameters on {d_in} "
+            f"inputs, not Table 1's {PAPER_T1_PARAMS['pinn']:,}. The text and the table "
+            "conflict; we follow the table's parameter count.")
+
 
 PAPER_T2 = {"pinn": (0.0082, 0.0908, 0.0457, 0.9942, 1.430),
             "physfeat": (0.0096, 0.0979, 0.0454, 0.9933, 1.438),
@@ -94,7 +120,8 @@ def main() -> None:
                           threads=args.threads)
         row = {"tag": tag, "variant": variant, "budget": budget, "seed": seed, "lags": lags,
                "u_mode": u_mode, "n": r.budget["n"], "epochs": r.history["epochs"],
-               "best_epoch": r.history["best_epoch"], **r.metrics}
+               "best_epoch": r.history["best_epoch"], "d_in": len(r.features),
+               "parameters": int(r.history["parameters"]), **r.metrics}
         results.append(row)
         print(f"{tag:10s} {variant:8s} {budget:>5s} seed={seed} lags={lags} u={u_mode}: "
               f"R²={row['r2']:.4f} mse={row['mse']:.4g} epochs={row['epochs']} "
@@ -165,8 +192,9 @@ def main() -> None:
       "batch 256, ≤ 1000 epochs; λ_corr = 0.01 for the PINN only, per Table 1).\n")
     w("## Table 1 — architecture\n")
     w("| Model | Input dim | Parameters (ours) | Parameters (paper) |\n|---|---|---|---|")
-    w("| PINN | 12 | 76,033 | 76,033 |\n| PhysFeat | 12 | 76,033 | 76,033 |\n"
-      "| NN | 7 | 75,393 | 75,393 |\n")
+    for v, label in (("pinn", "PINN"), ("physfeat", "PhysFeat"), ("nn", "NN")):
+        w(f"| {label} | {t2[v]['d_in']} | {t2[v]['parameters']:,} | {PAPER_T1_PARAMS[v]:,} |")
+    w("\n" + layer_note(t2["pinn"]["d_in"]) + "\n")
     w("## Table 2 — full training budget, validation set\n")
     w("| Model | MSE | RMSE (K/s) | MAE (K/s) | R² | R² noise-free | mean abs(corr.) | "
       "paper MSE | paper RMSE | paper MAE | paper R² | paper abs(corr.) |")
@@ -249,9 +277,11 @@ def main() -> None:
     w("- **Monitor split.** The paper's early stopping watches a \"validation loss\"; we watch a "
       "monitor carved from each budget (20 %) so the reported validation set is untouched. At "
       "3 % that leaves the networks ≈ 80 % of the paper's 293 training rows.")
+    noise_gap = max(abs(r["r2"] - r.get("r2_true", float("nan"))) for r in t2.values())
     w("- **Noise.** Sensor noise is 2 mK as in the paper; the R² against the noise-free target "
-      "(same stencil on the simulator's true Tc) is within ~1e-4 of the noisy one, so noise is "
-      "not what limits these numbers.\n")
+      "(same stencil on the simulator's true Tc) differs from the noisy one by at most "
+      f"{noise_gap:.1e} at the full budget (Table 2)"
+      + (", so noise is not what limits these numbers.\n" if noise_gap < 1e-3 else ".\n"))
     w("## Fit times\n")
     w(f"3 % fit: PINN {c3['pinn_s']:.1f} s, NN {c3['nn_s']:.1f} s (mean over seeds; target ≤ 10 s). "
       f"Full budget: PINN {t2['pinn']['fit_time_s']:.1f} s ({t2['pinn']['epochs']} epochs), "

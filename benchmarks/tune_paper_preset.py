@@ -216,8 +216,10 @@ def main() -> None:
         ("PID (no back-calculation)", {"tracking_time_s": np.inf}))
     for label, kw in variants:
         f = figures(p, **kw)
-        print(f"{label}: settling ±10 mK {f['settling_10mk_s']:.2f} s, 2 % (±40 mK) "
-              f"{f['settling_2pct_s']:.2f} s, overshoot {f['overshoot_mk']:.1f} mK, SS error "
+        print(f"{label}: settling ±10 mK {f['settling_10mk_s']:.2f} s (held "
+              f"{DURATION - f['settling_10mk_s']:.1f} s before the {DURATION:.0f} s record ends), "
+              f"2 % (±40 mK) {f['settling_2pct_s']:.2f} s (held "
+              f"{DURATION - f['settling_2pct_s']:.1f} s), overshoot {f['overshoot_mk']:.1f} mK, SS error "
               f"{f['ss_error_mk']:.2f} mK (on the measurement {f['ss_error_meas_mk']:.2f} mK), "
               f"holding {f['i_hold_25']:+.3f} -> {f['i_final']:+.3f} A")
 

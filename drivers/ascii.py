@@ -96,6 +96,12 @@ def parse_error_code(line: str) -> int:
     return int(head)
 
 
+#: what :meth:`AsciiDriver.cycle_cost_s` assumes of a reply (characters before the terminator)
+#: and of the board's response latency (s) per query
+REPLY_BYTES = 8
+BOARD_LATENCY_S = 0.001
+
+
 class AsciiDriver(SerialLink, Driver):
     """A SCPI-like TEC source driven in constant-current mode.
 
@@ -221,6 +227,8 @@ class AsciiDriver(SerialLink, Driver):
                 if line is None:
                     last = f"no reply within {self.timeout:g} s"
                     continue
+                # a link faster than its baud: the board acted no later than its reply came
+                self.acted_at = min(self.acted_at, self.clock.now())
                 return parse(line)
             except ReplyError as exc:
                 last = str(exc)
@@ -240,9 +248,19 @@ class AsciiDriver(SerialLink, Driver):
 
     def _read(self) -> Sample:
         tc = self._query(self.cmd["read_temperature"], parse_number)
-        t = self.clock.now()
+        t = self.acted_at  # when the board took the reading, not when its reply arrived
         current = self._query(self.cmd["read_current"], parse_number)
         return Sample(t=t, tc=tc, current=current)
+
+    def cycle_cost_s(self) -> float:
+        """Two queries (temperature, current) and one unanswered command (set current) at
+        10 bits a byte; each reply costed as :data:`REPLY_BYTES` (a number and its terminator,
+        e.g. ``25.1234\\n``) plus the board's :data:`BOARD_LATENCY_S`."""
+        sent = sum(len(c.encode(self._enc)) + len(self._term) for c in (
+            self.cmd["read_temperature"], self.cmd["read_current"],
+            self.cmd["set_current"].format(amps=-1.2345)))
+        line_bytes = sent + 2 * (REPLY_BYTES + len(self._rterm))
+        return line_bytes * 10 / self.baud + 2 * BOARD_LATENCY_S
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "port": self.port, "baud": self.baud,

@@ -251,7 +251,9 @@ class CanDriver(Driver):
         tc = float(s["ColdSideTemp"])
         if s["SensorFault"] or tc <= SNA_BELOW_C:
             tc = float("nan")
-        return Sample(t=self.clock.now(), tc=tc, current=float(s["ActualCurrent"]),
+        # stamped when that status arrived, not now: a board that stopped streaming leaves the
+        # last frame in use for up to the timeout, and a log must see how old its reading is
+        return Sample(t=self._latest_rx, tc=tc, current=float(s["ActualCurrent"]),
                       extra={"t_sink": float(s["SinkTemp"]), "voltage": float(s["ActualVoltage"]),
                              "output_on": float(s["OutputOn"]),
                              "over_temp": float(s["OverTemp"])})

@@ -23,19 +23,33 @@ corrupt reply is retried with a fresh sequence number, at most ``retries`` times
 the board's own communication watchdog / fallback behaviour (vendor service software) before
 running unattended; tecctl cannot do it for you. The emulator (``tecctl emulate mecom``) has one.
 
+**The board's own loop** (:class:`~tecctl.driver.OnBoardLoop`, ``tecctl deploy``): the driver
+writes Target Object Temp (3000), Kp (3010, A/K), Ti (3011, s), Td (3012, s), the Current and
+Voltage Limitation (2030, 2031), selects the temperature controller as the output's input
+(2000 := 2) and enables the output; the board's setpoint ramp, Coarse Temp Ramp (3003, K/s),
+where a deploy asks for one (a firmware without it answers error 5: :meth:`read_board_loop`
+then reports no ramp); Save Data to Flash (108) only when asked, then it waits for
+Flash Status (109) to read 0. The ids are the vendor's (pyMeCom ``mecom/commands.py``
+TEC_PARAMETERS, commit 12aac00, 2025); the units of Kp on a given firmware are *unconfirmed*
+(``mecom.md``): the deploy reads every value back and verifies the loop with a step before any
+flash. A real board may also save parameters to flash by itself (some firmware treat 108 as an
+auto-save switch, 0 = on): writing 0 is what saves under either reading.
+
 pyserial is imported lazily, inside :meth:`MeComDriver._open_device`.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import random
 import struct
 from typing import Any, ClassVar, Literal
 
 from tecctl.clock import Clock
-from tecctl.driver import Driver, Limits, Sample
+from tecctl.driver import BoardLoopSettings, Driver, Limits, Sample
 from tecctl.errors import (
+    ConfigError,
     DeviceError,
     DriverInitError,
     DriverNotAvailable,
@@ -72,6 +86,31 @@ OUTPUT_ENABLE = 2010
 CURRENT_LIMITATION = 2030
 LIVE_ENABLE = 50000
 LIVE_SET_CURRENT = 50001
+# the board's own temperature controller and its flash (ids: pyMeCom mecom/commands.py,
+# TEC_PARAMETERS at commit 12aac00)
+SAVE_TO_FLASH = 108
+FLASH_STATUS = 109
+VOLTAGE_LIMITATION = 2031
+TARGET_OBJECT_TEMP = 3000
+BOARD_KP = 3010
+BOARD_TI = 3011
+BOARD_TD = 3012
+#: the board's setpoint ramp (pyMeCom TEC_PARAMETERS at commit 12aac00 names them; units per
+#: mecom.md: K/s and K); Proximity Width is read by nothing here, named for completeness
+COARSE_TEMP_RAMP = 3003
+PROXIMITY_WIDTH = 3002
+#: "parameter not available": a firmware without the parameter
+PARAM_NOT_AVAILABLE = 5
+INPUT_LIVE = 1
+INPUT_TEMPERATURE_CONTROLLER = 2
+#: Flash Status polls after a save, and the wait between them (s, on the driver's clock)
+FLASH_POLLS = 20
+FLASH_POLL_S = 0.1
+
+#: the board's stated response latency per transaction (s): what :meth:`MeComDriver.cycle_cost_s`
+#: adds to the line time (the emulator's default, ``tecctl_drivers.emulators.serve``)
+BOARD_LATENCY_S = 0.001
+BITS_PER_BYTE = 10  # 8N1
 
 IDENT_LENGTH = 20
 # reply lengths including '!' and '\r': ack, error, value, identification
@@ -208,6 +247,10 @@ class MeComDriver(SerialLink, Driver):
     name: ClassVar[str] = "mecom"
     description: ClassVar[str] = "Meerstetter TEC boards over MeCom serial/TCP"
     link_name = "MeCom board"
+    #: modules at their own addresses on one RS-485 line share the port (one driver each)
+    share_port = True
+    #: the board's own temperature loop runs (started here, not yet turned off)
+    _board_loop_on: bool = False
 
     def __init__(self, *, port: str | None = None, address: int = 0, baud: int = 57600,
                  timeout: float = 0.25, retries: int = 2, instance: int = 1,
@@ -232,6 +275,9 @@ class MeComDriver(SerialLink, Driver):
         self.identification = ""
         #: counters for the log: retried requests, discarded stale replies
         self.stats = {"requests": 0, "retried": 0, "stale_replies": 0}
+        #: reads since the actual current was last read (the next read reads it when this
+        #: reaches :attr:`current_readback_every`)
+        self._reads_since_current = 0
 
     # -- transport ---------------------------------------------------------------------------
     def _open_device(self) -> None:
@@ -305,7 +351,11 @@ class MeComDriver(SerialLink, Driver):
                         last = f"no reply within {self.timeout:g} s"
                         break
                     try:
-                        return parse_reply(reply, self.address, seq, req_crc, expect)
+                        payload_ok = parse_reply(reply, self.address, seq, req_crc, expect)
+                        # a link faster than its baud (a pty, an instant test link): the board
+                        # acted no later than its reply came
+                        self.acted_at = min(self.acted_at, self.clock.now())
+                        return payload_ok
                     except StaleReply:
                         self.stats["stale_replies"] += 1
                         continue
@@ -331,6 +381,8 @@ class MeComDriver(SerialLink, Driver):
 
     # -- the Driver hooks --------------------------------------------------------------------
     def _set_output(self, on: bool) -> None:
+        if not on:
+            self._board_loop_on = False
         self._set(OUTPUT_ENABLE, encode_int32(1 if on else 0))
 
     def _set_current(self, amps: float) -> None:
@@ -341,9 +393,123 @@ class MeComDriver(SerialLink, Driver):
 
     def _read(self) -> Sample:
         tc = self.read_float(OBJECT_TEMPERATURE)
-        t = self.clock.now()
+        t = self.acted_at  # when the board took the reading, not when its reply arrived
+        self._reads_since_current += 1
+        if self._reads_since_current < self.current_readback_every:
+            # one transaction saved: the base class reports the commanded current, marked
+            return Sample(t=t, tc=tc, current=math.nan, current_measured=False)
+        self._reads_since_current = 0
         # a non-finite reading is returned as it is: the base class trips on it (output off)
         return Sample(t=t, tc=tc, current=self.read_float(ACTUAL_CURRENT))
+
+    def set_current_readback_every(self, every: int) -> None:
+        super().set_current_readback_every(every)
+        self._reads_since_current = every - 1  # the next read measures
+
+    def _retried_requests(self) -> int:
+        return self.stats["retried"]
+
+    # -- the board's own loop (tecctl.driver.OnBoardLoop) ---------------------------------------
+    def read_board_loop(self) -> BoardLoopSettings:
+        self._require_open()
+        return BoardLoopSettings(
+            target_c=self.read_float(TARGET_OBJECT_TEMP), kp_a_per_k=self.read_float(BOARD_KP),
+            ti_s=self.read_float(BOARD_TI), td_s=self.read_float(BOARD_TD),
+            current_limit_a=self.read_float(CURRENT_LIMITATION),
+            voltage_limit_v=self.read_float(VOLTAGE_LIMITATION), ramp_k_per_s=self._read_ramp())
+
+    def _read_ramp(self) -> float | None:
+        """Coarse Temp Ramp (K/s), or None where this firmware has no such parameter."""
+        try:
+            return self.read_float(COARSE_TEMP_RAMP)
+        except DeviceError as exc:
+            if exc.code == PARAM_NOT_AVAILABLE:
+                return None
+            raise
+
+    def write_board_loop(self, settings: BoardLoopSettings) -> dict[str, float]:
+        self._require_open()
+        if not 0 < settings.current_limit_a <= self.limits.current_a:
+            raise ConfigError(f"board current limit {settings.current_limit_a:g} A: must be in "
+                              f"(0, {self.limits.current_a:g}] A, tecctl's --current-limit")
+        self._check_target(settings.target_c)
+        writes: dict[int, float] = {CURRENT_LIMITATION: settings.current_limit_a}
+        if settings.voltage_limit_v is not None:
+            writes[VOLTAGE_LIMITATION] = settings.voltage_limit_v
+        writes.update({BOARD_KP: settings.kp_a_per_k, BOARD_TI: settings.ti_s,
+                       BOARD_TD: settings.td_s})
+        if settings.ramp_k_per_s is not None:  # before the target, so a new target ramps
+            writes[COARSE_TEMP_RAMP] = settings.ramp_k_per_s
+        writes[TARGET_OBJECT_TEMP] = settings.target_c
+        for param, value in writes.items():
+            self._set(param, encode_float32(value))
+        # what the board was sent: FLOAT32, so rounded as the board stores it
+        return {str(p): decode_float32(encode_float32(v)) for p, v in writes.items()}
+
+    def set_board_target(self, target_c: float) -> None:
+        self._require_open()
+        self._check_target(target_c)
+        self._set(TARGET_OBJECT_TEMP, encode_float32(target_c))
+
+    def start_board_loop(self) -> None:
+        self._require_open()
+        if self.polarity == "reversed":
+            # the host flips its own commands; the board's loop cannot be told to
+            raise ConfigError("the board's own loop cannot run a module wired the wrong way "
+                              "round (--polarity reversed): swap its leads first")
+        self._set(INPUT_SELECTION, encode_int32(INPUT_TEMPERATURE_CONTROLLER))
+        self._set(OUTPUT_ENABLE, encode_int32(1))
+        self._board_loop_on = True
+
+    def stop_board_loop(self) -> None:
+        self._board_loop_on = False
+        self._set(OUTPUT_ENABLE, encode_int32(0))
+
+    def save_board_to_flash(self) -> None:
+        self._require_open()
+        self._set(SAVE_TO_FLASH, encode_int32(0))
+        status = -1
+        for _ in range(FLASH_POLLS):
+            status = self.read_int(FLASH_STATUS)
+            if status == 0:
+                return
+            self.clock.sleep_until(self.clock.now() + FLASH_POLL_S)
+        raise DriverOperationError(f"MeCom board at address {self.address}: Flash Status (109) "
+                                   f"still reads {status} after {FLASH_POLLS} polls; the "
+                                   "configuration may not be saved")
+
+    def release_running(self) -> None:
+        if not (self._open and self._board_loop_on):
+            raise DriverOperationError("release_running: the board's own loop is not running")
+        self._open = False  # on purpose: close() would turn the output off
+        self._close_device()
+
+    def _check_target(self, target_c: float) -> None:
+        lim = self.limits
+        if not (math.isfinite(target_c) and lim.tc_min_c < target_c < lim.tc_max_c):
+            raise ConfigError(f"board target {target_c:g} °C is outside the Tc safety window "
+                              f"({lim.tc_min_c:g} .. {lim.tc_max_c:g} °C)")
+
+    def transaction_cost_s(self, request: bytes, reply_len: int) -> float:
+        """One request/reply exchange on the line: both frames at 10 bits a byte at
+        :attr:`baud`, plus :data:`BOARD_LATENCY_S`. A ``socket://`` port is costed at the
+        same baud: behind it is a serial line (a bridge, or the emulator's line model)."""
+        return (len(request) + reply_len) * BITS_PER_BYTE / self.baud + BOARD_LATENCY_S
+
+    def cycle_cost_s(self) -> float:
+        """A cycle is three transactions, as MeCom has no request that reads several parameters
+        (``?VR`` names one id and one instance; mecom.md): read 1000, read 1020, set 50001.
+        ~24 ms at 57600 baud (122 bytes, 21.2 ms of line time, plus 3 x 1 ms latency); a cycle
+        that skips the current readback (:meth:`current_readback_cost_s`) ~16 ms."""
+        write = build_frame(self.address, 0, set_payload(LIVE_SET_CURRENT, encode_float32(0.0),
+                                                         self.instance))
+        return (2 * self.current_readback_cost_s()
+                + self.transaction_cost_s(write, _ACK_LEN))
+
+    def current_readback_cost_s(self) -> float:
+        """One read transaction (1020 costs what 1000 does): ~8.1 ms at 57600 baud."""
+        read = build_frame(self.address, 0, read_payload(ACTUAL_CURRENT, self.instance))
+        return self.transaction_cost_s(read, _VALUE_LEN)
 
     def describe(self) -> dict[str, Any]:
         return {"driver": self.name, "port": self.port, "address": self.address,

@@ -5,6 +5,9 @@ pyserial URL, the TCP tweak a ``socket://`` link needs, and the link bookkeeping
 from __future__ import annotations
 
 import logging
+import math
+import threading
+from dataclasses import dataclass
 from typing import Any
 
 from tecctl.errors import DriverNotAvailable, DriverOperationError
@@ -42,20 +45,60 @@ def _no_delay(ser: Any) -> None:
             log.debug("TCP_NODELAY: %s", exc)
 
 
+@dataclass
+class _SharedPort:
+    """One open port that several drivers in this process use (modules at their own addresses
+    on one RS-485 line): the port, its one receive buffer, its speed and how many hold it."""
+
+    ser: Any
+    rx: bytearray
+    baud: int
+    users: int = 0
+
+
+#: open shared ports by their name; a driver's transactions on one are never concurrent (a
+#: station sweeps one bus from one thread, :mod:`tecctl.station_sweep`)
+_SHARED: dict[str, _SharedPort] = {}
+_SHARED_LOCK = threading.Lock()
+
+
 class SerialLink:
     """The link bookkeeping MeCom and ASCII share, mixed in before :class:`Driver`: the open port
     ``_ser``, the receive buffer ``_rx`` and, once a read or write has failed, ``_link_lost``
     (every later request then fails at once with the first cause instead of timing out).
-    ``link_name`` names the far end in the one-line errors."""
+    ``link_name`` names the far end in the one-line errors.
+
+    ``share_port``: drivers of an addressed bus (MeCom) that open the same port in one process
+    share it — one open port and one receive buffer, closed when the last of them closes —
+    so several modules at their own addresses on one RS-485 line each have a driver."""
 
     link_name: str = "the board"
+    share_port: bool = False
+    #: when the board acted on the last request written (the driver's clock): once its last
+    #: byte had arrived at the line's baud — the instant it took a reading or applied a command
+    acted_at: float = math.nan
     port: str
+    baud: int
+    clock: Any
     _ser: Any
     _rx: bytearray
     _link_lost: str | None
+    _shared: bool = False
 
     def _open_link(self, baud: int, timeout: float, what: str) -> None:
         """Open the port with an empty input (whatever the board sent before is stale)."""
+        if self.share_port:
+            with _SHARED_LOCK:
+                held = _SHARED.get(self.port)
+                if held is not None:
+                    if held.baud != baud:
+                        raise DriverNotAvailable(
+                            f"{what} {self.port} is open at {held.baud} baud for another "
+                            f"module on the bus; this one asks for {baud}")
+                    held.users += 1
+                    self._ser, self._rx, self._shared = held.ser, held.rx, True
+                    self._link_lost = None
+                    return
         self._ser = open_serial(self.port, baud, timeout, what)
         self._rx.clear()
         self._link_lost = None
@@ -64,17 +107,33 @@ class SerialLink:
         except Exception as exc:
             self._release()
             raise self._lost(exc) from None
+        if self.share_port:
+            with _SHARED_LOCK:
+                _SHARED[self.port] = _SharedPort(self._ser, self._rx, baud, users=1)
+                self._shared = True
 
     def _close_device(self) -> None:
         self._release()
 
     def _release(self) -> None:
-        if self._ser is not None:
-            try:
-                self._ser.close()
-            except Exception as exc:  # closing a dead link must not mask the real error
-                log.debug("closing %s: %s", self.port, exc)
-            self._ser = None
+        if self._ser is None:
+            return
+        if self._shared:
+            self._shared = False
+            with _SHARED_LOCK:
+                held = _SHARED.get(self.port)
+                if held is not None and held.ser is self._ser:
+                    held.users -= 1
+                    if held.users > 0:  # another module on the bus still uses it
+                        self._ser = None
+                        self._rx = bytearray()
+                        return
+                    del _SHARED[self.port]
+        try:
+            self._ser.close()
+        except Exception as exc:  # closing a dead link must not mask the real error
+            log.debug("closing %s: %s", self.port, exc)
+        self._ser = None
 
     def _lost(self, exc: BaseException) -> DriverOperationError:
         # one line whatever the OS or pyserial put in the message
@@ -86,10 +145,15 @@ class SerialLink:
         if self._link_lost is not None or self._ser is None:
             raise DriverOperationError(f"link to {self.link_name} on {self.port} lost: "
                                        f"{self._link_lost or 'port closed'}")
+        self.acted_at = self.clock.now() + len(data) * 10 / self.baud  # 8N1: 10 bits a byte
         try:
             self._ser.write(data)
         except Exception as exc:  # pyserial raises SerialException / OSError / timeouts
             raise self._lost(exc) from None
+
+    def _command_landing_time(self) -> float:
+        """The set-current request's last byte on the board (its reply comes after)."""
+        return self.acted_at
 
     def _in_waiting(self) -> int:
         """Bytes the port holds; an unplugged USB adapter fails here (the ioctl's OSError)."""

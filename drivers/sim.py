@@ -28,6 +28,9 @@ class SimDriver(Driver):
     :param dt: integration period (s); reads are quantised to it.
     :param defect: a deliberately broken module (:mod:`tecctl.plant.defects`: weak-sink,
         sensor-offset, high-r, weak-bond); None: healthy.
+    :param aging: how the module ages (:mod:`tecctl.plant.aging`: a profile name such as
+        ``combined``, or an ``Aging``); None: it does not.
+    :param hours: its operating hours at the start (the plant is aged to them).
     """
 
     name: ClassVar[str] = "sim"
@@ -38,12 +41,12 @@ class SimDriver(Driver):
                  seed: int = 0, realtime: bool = False, dt: float = 0.01, spread: float = 0.10,
                  noise_k: float | None = None, limits: Limits | None = None, timeout: float = 1.0,
                  clock: Clock | None = None, polarity: str = "normal",
-                 defect: str | None = None) -> None:
+                 defect: str | None = None, aging: Any = None, hours: float = 0.0) -> None:
         if clock is None:
             clock = MonotonicClock() if realtime else VirtualClock()
         super().__init__(limits=limits, timeout=timeout, clock=clock, polarity=polarity)
         self.sim = build_module(preset, module, spread=spread, dt=dt, noise_k=noise_k, seed=seed,
-                                t0=self.clock.now(), defect=defect)
+                                t0=self.clock.now(), defect=defect, aging=aging, hours=hours)
         self.defect = defect
         self.params = self.sim.params
         self.plant = self.sim.plant
@@ -85,7 +88,7 @@ class SimDriver(Driver):
         extra = {"t_sink": truth["th"], "voltage": self.sim.voltage(i)}
         return Sample(t=self.sim.t_plant, tc=tc_meas, current=i, extra=extra, truth=truth)
 
-    def start_run(self, initial_tc: float | None = None) -> None:
+    def start_run(self, initial_tc: float | None = None) -> bool:
         """Start a run at rest at ``initial_tc``: the steady state that the holding current keeps
         there (so a fast package does not drift off its start before the first sample), or, where
         no current within the limit holds it, the hidden nodes at rest around a pinned cold side."""
@@ -98,6 +101,7 @@ class SimDriver(Driver):
                 self.sim.reset(initial_tc)
             self.restart_watch()  # the module jumped to its new start on purpose
         self.sim.resync(self.clock.now())
+        return initial_tc is not None
 
     def settle_at(self, tc: float) -> float:
         """Put the module in the steady state that holds the cold side at ``tc`` °C and return
@@ -118,7 +122,27 @@ class SimDriver(Driver):
         self._advance()
         self.sim.set_ambient(t_amb)
 
+    @property
+    def operating_hours(self) -> float:
+        """The module's operating hours (its age, :mod:`tecctl.plant.aging`)."""
+        return self.sim.hours
+
+    def fast_forward(self, hours: float) -> None:
+        """Jump the module's age to ``hours`` operating hours (simulator only; between runs)."""
+        self._advance()
+        self.sim.fast_forward(hours)
+        self.params = self.sim.params
+
+    def set_operating_hours(self, hours: float) -> None:
+        """Age the module to ``hours`` during a run, keeping its state (a long hold's drift)."""
+        self._advance()
+        self.sim.set_operating_hours(hours)
+        self.params = self.sim.params
+
     def describe(self) -> dict[str, Any]:
+        aging = self.sim.aging
         return {"driver": self.name, "preset": self.preset, "module": self.module,
                 "defect": self.defect, "plant": self.sim.describe(), "integration_dt": self.plant.dt,
-                "noise_k": self.noise_k}
+                "noise_k": self.noise_k,
+                **({"aging": aging.to_dict(), "operating_hours": self.sim.hours}
+                   if aging is not None else {})}

@@ -8,7 +8,9 @@ Roles:
   ``OUT/<serial>``, returned as a JSON-able dict with the fit's warnings (the worker prints
   nothing; the client shows them). It never raises for a bad sweep: a :class:`TecctlError` (or
   any exception) comes back as ``{"ok": False, "error": ...}``.
-* :func:`run_batch` runs on the station (the client): checks every module before fitting
+* :func:`run_batch` runs on the station (the client): skips a module whose standing model is
+  current (the same sweep content and fit settings, :func:`~tecctl.record_policy.current_model`;
+  ``refit`` fits it again), checks every other module before fitting
   (:mod:`tecctl.record_policy`: refit without ``--force``, a sweep changed since it was recorded;
   a non-empty output, a serial twice in one batch), dispatches (:mod:`tecctl.batch_executors`),
   and records each result in the calibration database as it arrives — only the client writes
@@ -30,7 +32,14 @@ from typing import Any
 from tecctl.batch_executors import DIED, run_dask, run_pool
 from tecctl.errors import ConfigError, TecctlError
 from tecctl.fitting import FitOptions, fit_module, refuse_nonempty_out
-from tecctl.record_policy import module_lock, precheck_fit, record_fit, serial_of
+from tecctl.record_policy import (
+    current_model,
+    fit_settings,
+    module_lock,
+    precheck_fit,
+    record_fit,
+    serial_of,
+)
 
 __all__ = ["DIED", "FitOptions", "FitTask", "ModuleResult", "fit_one", "run_batch"]
 
@@ -64,6 +73,7 @@ class ModuleResult:
     log_sha256: str | None = None
     model_sha256: str | None = None
     warnings: list[str] = field(default_factory=list)  # the fit's, for the client to show once
+    skipped: bool = False  # its standing model is current: not fitted again (run_id is that fit)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -100,7 +110,7 @@ Worker = Callable[[FitTask], dict[str, Any]]
 def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOptions, *,
               workers: int = 1, cluster: str | None = None, db_path: str | Path | None = None,
               station: str | None = None, lot: str | None = None, force: bool = False,
-              on_start: Callable[[int], None] | None = None,
+              refit: bool = False, on_start: Callable[[int], None] | None = None,
               on_done: Callable[[ModuleResult], None] | None = None,
               worker_fn: Worker = fit_one) -> list[ModuleResult]:
     """Fit every sweep in ``logs`` into ``out_root/<serial>``; results in completion order.
@@ -108,6 +118,11 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
     ``workers`` > 1: local spawn processes; ``cluster``: a Dask scheduler address
     (``tcp://host:8786``). ``on_start(n_tasks)`` is called once the checks are done,
     ``on_done(result)`` as each module finishes or fails (the record is already written).
+
+    A module whose standing fit is current (:func:`~tecctl.record_policy.current_model`) is not
+    fitted again: its result is ``skipped`` and carries that fit's run, model and verdict.
+    ``refit`` fits every module (superseding current fits, replacing their outputs, as
+    ``force`` does).
     """
     from tecctl.db import now_iso, open_db, sweep_sha256
 
@@ -125,7 +140,9 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
             if on_done is not None:
                 on_done(r)
 
-        refused: list[ModuleResult] = []
+        refused: list[ModuleResult] = []  # and skipped: done before any fit starts
+        settings = fit_settings(options)
+        force = force or refit
         for log in logs:
             serial = Path(log).name
             try:
@@ -136,6 +153,16 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
                 seen[serial] = str(log)
                 if db is not None:
                     locks.enter_context(module_lock(db, serial))
+                    cur = None if refit else current_model(db, serial, sweep_sha256(log),
+                                                           settings)
+                    if cur is not None:
+                        acc = cur.get("acceptance") or {}
+                        refused.append(ModuleResult(
+                            serial=serial, log=str(log), out=cur["model_path"], ok=True,
+                            skipped=True, run_id=cur["id"], verdict=acc.get("verdict"),
+                            failed_checks=list(acc.get("failed") or []), acceptance=acc or None,
+                            log_sha256=cur["log_sha256"], model_sha256=cur["model_sha256"]))
+                        continue
                 h = precheck_fit(db, log, serial, force) if db is not None else sweep_sha256(log)
                 out = Path(out_root) / serial
                 refuse_nonempty_out(out, force, inputs=logs)
@@ -170,8 +197,8 @@ def run_batch(logs: Sequence[str | Path], out_root: str | Path, options: FitOpti
                 budget=task.options.budget, summary=r.summary, acceptance=r.acceptance,
                 log_sha256=r.log_sha256 or task.log_sha256, model_sha256=r.model_sha256,
                 station=station, lot=lot, force=force, started_at=started, error=r.error,
-                extra={"batch": {"workers": workers, "cluster": cluster, "worker": r.worker,
-                                 "elapsed_s": r.elapsed_s}})
+                settings=settings, extra={"batch": {"workers": workers, "cluster": cluster,
+                                                    "worker": r.worker, "elapsed_s": r.elapsed_s}})
             done(r)
     finally:
         locks.close()

@@ -20,7 +20,10 @@ recorded in ``schema_version``. A database written by a newer tecctl (a version 
 :data:`SCHEMA_VERSION`) is refused with a clear error, never used.
 
 Nothing is ever deleted: refitting a module with ``--force`` adds a new fit record and marks the
-previous ones ``superseded_by`` it.
+previous ones ``superseded_by`` it. A module taken off the line is *retired* (hidden from
+``modules list``, its runs kept; un-retiring brings it back); a wrong serial (a log directory
+without a module field became one) is *corrected*: its runs move to the right serial, merged
+with that module's if it has any, and ``serial_corrections`` keeps what was changed.
 """
 
 from __future__ import annotations
@@ -86,7 +89,53 @@ MIGRATIONS: list[tuple[int, str, str]] = [
         CREATE INDEX runs_serial_kind ON runs (serial, kind, id);
         CREATE INDEX runs_log_path ON runs (log_path, id);
     """),
+    (3, "modules can be retired; serial corrections", """
+        ALTER TABLE modules ADD COLUMN retired_at TEXT;
+        ALTER TABLE modules ADD COLUMN retired_reason TEXT;
+        CREATE TABLE serial_corrections (
+            id          INTEGER PRIMARY KEY AUTOINCREMENT,
+            old_serial  TEXT NOT NULL,
+            new_serial  TEXT NOT NULL,
+            reason      TEXT,
+            runs        INTEGER NOT NULL,
+            station     TEXT NOT NULL,
+            corrected_at TEXT NOT NULL
+        );
+    """),
+    (4, "model versions of online adaptation, drift baselines, recalibration alerts", """
+        CREATE TABLE model_versions (
+            id              INTEGER PRIMARY KEY AUTOINCREMENT,
+            serial          TEXT NOT NULL,
+            base_sha256     TEXT NOT NULL,
+            version         INTEGER NOT NULL,
+            run_id          INTEGER REFERENCES runs(id),
+            kind            TEXT NOT NULL,
+            coef            TEXT NOT NULL,
+            change          TEXT NOT NULL DEFAULT '{}',
+            created_at      TEXT NOT NULL
+        );
+        CREATE INDEX model_versions_serial ON model_versions (serial, base_sha256, id);
+        CREATE TABLE drift_baselines (
+            id              INTEGER PRIMARY KEY AUTOINCREMENT,
+            serial          TEXT NOT NULL,
+            model_sha256    TEXT NOT NULL,
+            run_id          INTEGER REFERENCES runs(id),
+            baseline        TEXT NOT NULL,
+            created_at      TEXT NOT NULL
+        );
+        CREATE TABLE alerts (
+            id              INTEGER PRIMARY KEY AUTOINCREMENT,
+            serial          TEXT NOT NULL,
+            kind            TEXT NOT NULL,
+            run_id          INTEGER REFERENCES runs(id),
+            evidence        TEXT NOT NULL DEFAULT '{}',
+            raised_at       TEXT NOT NULL
+        );
+        CREATE INDEX alerts_serial ON alerts (serial, id);
+    """),
 ]
+#: the alert a drift beyond its threshold raises; it stands until the module is refitted
+NEEDS_RECALIBRATION = "needs recalibration"
 SCHEMA_VERSION = MIGRATIONS[-1][0]
 
 JSON_FIELDS = ("metrics", "acceptance", "details")
@@ -326,7 +375,8 @@ class CalibrationDB:
             if serial is not None:
                 row = c.execute("SELECT lot FROM modules WHERE serial = ?", (serial,)).fetchone()
                 if row is None:
-                    c.execute("INSERT INTO modules VALUES (?, ?, ?, ?)",
+                    c.execute("INSERT INTO modules (serial, lot, first_seen, last_seen) "
+                              "VALUES (?, ?, ?, ?)",
                               (serial, lot, finished, finished))
                 else:
                     lot_ = lot if lot is not None else row["lot"]
@@ -349,6 +399,82 @@ class CalibrationDB:
             return rid
 
         return self.transaction(write)
+
+    def _known(self, c: sqlite3.Connection, serial: str) -> sqlite3.Row:
+        row = c.execute("SELECT * FROM modules WHERE serial = ?", (serial,)).fetchone()
+        if row is None:
+            raise ConfigError(f"module {serial} is not in {self.path}")
+        return row
+
+    def retire(self, serial: str, reason: str | None = None) -> None:
+        """Take a module off the list (its runs stay); refused if it is not in the record or
+        already retired."""
+        validate_serial(serial)
+
+        def write(c: sqlite3.Connection) -> None:
+            row = self._known(c, serial)
+            if row["retired_at"] is not None:
+                raise ConfigError(f"module {serial} was already retired on {row['retired_at']}")
+            c.execute("UPDATE modules SET retired_at = ?, retired_reason = ? WHERE serial = ?",
+                      (now_iso(), reason, serial))
+
+        self.transaction(write)
+
+    def unretire(self, serial: str) -> None:
+        """Bring a retired module back onto the list."""
+        validate_serial(serial)
+
+        def write(c: sqlite3.Connection) -> None:
+            if self._known(c, serial)["retired_at"] is None:
+                raise ConfigError(f"module {serial} is not retired")
+            c.execute("UPDATE modules SET retired_at = NULL, retired_reason = NULL WHERE "
+                      "serial = ?", (serial,))
+
+        self.transaction(write)
+
+    def correct_serial(self, old: str, new: str, reason: str | None = None,
+                       station: str | None = None) -> int:
+        """Move every run of module ``old`` to serial ``new`` (merged into ``new``'s record when
+        it has one: the earliest first sighting, the latest last one, its lot unless it has
+        none; of two standing fits the later stands, the earlier is superseded by it). The
+        correction itself is kept in ``serial_corrections``. Returns the runs moved."""
+        validate_serial(old, "old serial")
+        validate_serial(new, "new serial")
+        if old == new:
+            raise ConfigError(f"module {old}: the corrected serial is the same")
+        at, where = now_iso(), default_station(station)
+
+        def write(c: sqlite3.Connection) -> int:
+            was = self._known(c, old)
+            moved = c.execute("UPDATE runs SET serial = ? WHERE serial = ?", (new, old)).rowcount
+            into = c.execute("SELECT * FROM modules WHERE serial = ?", (new,)).fetchone()
+            if into is None:
+                c.execute("UPDATE modules SET serial = ? WHERE serial = ?", (new, old))
+            else:
+                c.execute("UPDATE modules SET lot = ?, first_seen = ?, last_seen = ? WHERE "
+                          "serial = ?", (into["lot"] or was["lot"],
+                                         min(into["first_seen"], was["first_seen"]),
+                                         max(into["last_seen"], was["last_seen"]), new))
+                c.execute("DELETE FROM modules WHERE serial = ?", (old,))  # now a duplicate
+                standing = [r[0] for r in c.execute(
+                    "SELECT id FROM runs WHERE kind = 'fit' AND serial = ? AND status = 'ok' "
+                    "AND superseded_by IS NULL ORDER BY id", (new,))]
+                for rid in standing[:-1]:
+                    c.execute("UPDATE runs SET superseded_by = ? WHERE id = ?",
+                              (standing[-1], rid))
+            c.execute("INSERT INTO serial_corrections (old_serial, new_serial, reason, runs, "
+                      "station, corrected_at) VALUES (?, ?, ?, ?, ?, ?)",
+                      (old, new, reason, moved, where, at))
+            return int(moved)
+
+        return self.transaction(write)
+
+    def corrections(self, serial: str | None = None) -> list[dict[str, Any]]:
+        """The serial corrections (of or into ``serial``), oldest first."""
+        if serial is None:
+            return self._rows("SELECT * FROM serial_corrections ORDER BY id")
+        return self._rows("SELECT * FROM serial_corrections WHERE old_serial = ? OR "
+                          "new_serial = ? ORDER BY id", (serial, serial))
 
     # -- reads ---------------------------------------------------------------------------------
     def _rows(self, sql: str, args: tuple[Any, ...] = ()) -> list[dict[str, Any]]:
@@ -382,11 +508,15 @@ class CalibrationDB:
         rows = self._rows("SELECT * FROM modules WHERE serial = ?", (serial,))
         return rows[0] if rows else None
 
-    def modules(self, lot: str | None = None) -> list[dict[str, Any]]:
-        """One summary row per module: lot, counts, the last sweep and the standing fit."""
-        sql = "SELECT * FROM modules" + (" WHERE lot = ?" if lot is not None else "")
+    def modules(self, lot: str | None = None, retired: bool = False) -> list[dict[str, Any]]:
+        """One summary row per module: lot, counts, the last sweep and the standing fit; the
+        retired ones only with ``retired``."""
+        where = ([] if retired else ["retired_at IS NULL"]) + (
+            ["lot = ?"] if lot is not None else [])
+        sql = "SELECT * FROM modules" + (" WHERE " + " AND ".join(where) if where else "")
         out = []
         for m in self._rows(sql + " ORDER BY serial", (lot,) if lot is not None else ()):
+            m["alert"] = self.active_alert(m["serial"])
             runs = self.runs(m["serial"])
             sweeps = [r for r in runs if r["kind"] == "excite" and r["status"] == "ok"]
             fit = self.current_fit(m["serial"])
@@ -396,6 +526,64 @@ class CalibrationDB:
                         "last_sweep": sweeps[-1]["finished_at"] if sweeps else None,
                         "fit": fit})
         return out
+
+
+    # -- adaptation and drift (schema 3) ------------------------------------------------------
+    def add_model_version(self, serial: str, base_sha256: str, version: int, kind: str,
+                          coef: list[float], change: dict[str, Any], run_id: int | None) -> int:
+        """One accepted update (or rollback) of the module's model: version ``version`` of the
+        fit whose artifact hashes to ``base_sha256``, its coefficients and what changed (the
+        data it was fitted and validated on, the validation before/after)."""
+        def write(c: sqlite3.Connection) -> int:
+            cur = c.execute("INSERT INTO model_versions (serial, base_sha256, version, run_id, "
+                            "kind, coef, change, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                            (serial, base_sha256, version, run_id, kind, _dumps(coef),
+                             _dumps(change), now_iso()))
+            return int(cur.lastrowid or 0)
+        return self.transaction(write)
+
+    def model_versions(self, serial: str, base_sha256: str | None = None) -> list[dict[str, Any]]:
+        where = "serial = ?" + (" AND base_sha256 = ?" if base_sha256 else "")
+        args = (serial, base_sha256) if base_sha256 else (serial,)
+        rows = self._rows(f"SELECT * FROM model_versions WHERE {where} ORDER BY id", args)
+        for r in rows:
+            r["coef"], r["change"] = json.loads(r["coef"]), json.loads(r["change"])
+        return rows
+
+    def latest_model_version(self, serial: str, base_sha256: str) -> dict[str, Any] | None:
+        rows = self.model_versions(serial, base_sha256)
+        return rows[-1] if rows else None
+
+    def set_drift_baseline(self, serial: str, model_sha256: str, baseline: dict[str, Any],
+                           run_id: int | None) -> None:
+        self.transaction(lambda c: c.execute(
+            "INSERT INTO drift_baselines (serial, model_sha256, run_id, baseline, created_at) "
+            "VALUES (?, ?, ?, ?, ?)", (serial, model_sha256, run_id, _dumps(baseline), now_iso())))
+
+    def drift_baseline(self, serial: str, model_sha256: str) -> dict[str, Any] | None:
+        """The fresh module's drift baseline for this fitted model (the first one recorded)."""
+        rows = self._rows("SELECT * FROM drift_baselines WHERE serial = ? AND model_sha256 = ? "
+                          "ORDER BY id LIMIT 1", (serial, model_sha256))
+        return json.loads(rows[0]["baseline"]) if rows else None
+
+    def raise_alert(self, serial: str, evidence: dict[str, Any], run_id: int | None,
+                    kind: str = NEEDS_RECALIBRATION) -> int:
+        def write(c: sqlite3.Connection) -> int:
+            cur = c.execute("INSERT INTO alerts (serial, kind, run_id, evidence, raised_at) "
+                            "VALUES (?, ?, ?, ?, ?)", (serial, kind, run_id, _dumps(evidence),
+                                                       now_iso()))
+            return int(cur.lastrowid or 0)
+        return self.transaction(write)
+
+    def active_alert(self, serial: str) -> dict[str, Any] | None:
+        """The module's latest alert raised after its standing fit (a refit clears it), if any."""
+        fit = self.current_fit(serial)
+        rows = self._rows("SELECT * FROM alerts WHERE serial = ? AND raised_at > ? ORDER BY id "
+                          "DESC LIMIT 1", (serial, fit["finished_at"] if fit else ""))
+        if not rows:
+            return None
+        rows[0]["evidence"] = json.loads(rows[0]["evidence"])
+        return rows[0]
 
 
 def _abs(p: str | Path | None) -> str | None:
@@ -434,3 +622,182 @@ def open_db(path: str | Path | None = None) -> CalibrationDB | None:
     """The calibration record at ``path`` (see :func:`default_db_path`), or None when recording
     is off (:func:`recording_off`)."""
     return None if recording_off(path) else CalibrationDB(path)
+
+
+# -- deployments (``tecctl deploy``): what was written into a board's own loop ------------------
+#: its own table, created on first use (self-contained beside the versioned runs schema: a
+#: record that never deployed has none, and older tecctl versions ignore it). ``status``: ok,
+#: failed (the verify or the read-back), error (it did not finish: a link lost, a safety trip)
+DEPLOYMENT_STATUSES = ("ok", "failed", "error")
+DEPLOYMENTS_SQL = """
+    CREATE TABLE IF NOT EXISTS deployments (
+        id              INTEGER PRIMARY KEY AUTOINCREMENT,
+        serial          TEXT,
+        station         TEXT NOT NULL,
+        board           TEXT NOT NULL DEFAULT '{}',
+        gains_path      TEXT,
+        gains_sha256    TEXT,
+        written         TEXT NOT NULL DEFAULT '{}',
+        read_back       TEXT NOT NULL DEFAULT '{}',
+        verify          TEXT NOT NULL DEFAULT '{}',
+        passed          INTEGER NOT NULL CHECK (passed IN (0, 1)),
+        flashed         INTEGER NOT NULL CHECK (flashed IN (0, 1)),
+        left_running    INTEGER NOT NULL CHECK (left_running IN (0, 1)),
+        status          TEXT NOT NULL CHECK (status IN ('ok', 'failed', 'error')),
+        error           TEXT,
+        tecctl_version  TEXT NOT NULL,
+        started_at      TEXT NOT NULL,
+        finished_at     TEXT NOT NULL
+    )"""
+
+
+def _deployments_table(c: sqlite3.Connection) -> None:
+    """Create the table, or widen a first version's status check (ok, failed) to take
+    ``error`` too: SQLite cannot alter a CHECK, so its rows move to a new table (in the
+    caller's transaction, ids kept)."""
+    row = c.execute("SELECT sql FROM sqlite_master WHERE type = 'table' AND "
+                    "name = 'deployments'").fetchone()
+    if row is not None and "'error'" not in row[0]:
+        c.execute("ALTER TABLE deployments RENAME TO deployments_v1")
+        c.execute(DEPLOYMENTS_SQL)
+        c.execute("INSERT INTO deployments SELECT * FROM deployments_v1")
+        c.execute("DROP TABLE deployments_v1")
+    else:
+        c.execute(DEPLOYMENTS_SQL)
+DEPLOYMENT_JSON = ("board", "written", "read_back", "verify")
+
+
+def record_deployment(db: CalibrationDB, *, serial: str | None, station: str | None = None,
+                      board: dict[str, Any], gains_path: str | Path | None,
+                      gains_sha256: str | None, written: dict[str, Any],
+                      read_back: dict[str, Any], verify: dict[str, Any], passed: bool,
+                      flashed: bool, left_running: bool, status: str = "ok",
+                      error: str | None = None, started_at: str | None = None) -> int:
+    """Insert one deployment (and touch its module) in one transaction; returns its id.
+    ``written``: the parameters sent to the board, as it stores them; ``read_back``: what it
+    answered; ``verify``: the closed-loop step's metrics, criteria and failures."""
+    if serial is not None:
+        validate_serial(serial, "record: module serial")
+    finished = now_iso()
+    station = default_station(station)
+
+    if status not in DEPLOYMENT_STATUSES:
+        raise ValueError(f"deployment status {status!r}: one of {DEPLOYMENT_STATUSES}")
+
+    def write(c: sqlite3.Connection) -> int:
+        _deployments_table(c)
+        if serial is not None:
+            if c.execute("SELECT 1 FROM modules WHERE serial = ?", (serial,)).fetchone() is None:
+                c.execute("INSERT INTO modules (serial, lot, first_seen, last_seen) "
+                          "VALUES (?, NULL, ?, ?)", (serial, finished, finished))
+            else:
+                c.execute("UPDATE modules SET last_seen = ? WHERE serial = ?", (finished, serial))
+        cur = c.execute(
+            "INSERT INTO deployments (serial, station, board, gains_path, gains_sha256, written, "
+            "read_back, verify, passed, flashed, left_running, status, error, tecctl_version, "
+            "started_at, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (serial, station, _dumps(board), _abs(gains_path), gains_sha256, _dumps(written),
+             _dumps(read_back), _dumps(verify), int(passed), int(flashed), int(left_running),
+             status, error, __version__, started_at or finished, finished))
+        return int(cur.lastrowid or 0)
+
+    return db.transaction(write)
+
+
+def deployments(db: CalibrationDB, serial: str | None = None) -> list[dict[str, Any]]:
+    """Every deployment (of ``serial``), oldest first; none where nothing was ever deployed."""
+    have = db._rows("SELECT name FROM sqlite_master WHERE type = 'table' AND "
+                    "name = 'deployments'")
+    if not have:
+        return []
+    sql = "SELECT * FROM deployments" + (" WHERE serial = ?" if serial is not None else "")
+    rows = db._rows(sql + " ORDER BY id", (serial,) if serial is not None else ())
+    for r in rows:
+        for k in DEPLOYMENT_JSON:
+            if isinstance(r.get(k), str):
+                r[k] = json.loads(r[k])
+        for k in ("passed", "flashed", "left_running"):
+            r[k] = bool(r[k])
+    return rows
+
+
+# -- tune runs (``tecctl tune``): the gains a module was tuned to and how they were checked ------
+#: its own table, created on first use like ``deployments`` (a record that never tuned has none)
+TUNES_SQL = """
+    CREATE TABLE IF NOT EXISTS tunes (
+        id              INTEGER PRIMARY KEY AUTOINCREMENT,
+        serial          TEXT,
+        station         TEXT NOT NULL,
+        lot             TEXT,
+        method          TEXT,
+        rule            TEXT,
+        gains_path      TEXT,
+        gains_sha256    TEXT,
+        gains           TEXT NOT NULL DEFAULT '{}',
+        verification    TEXT NOT NULL DEFAULT '{}',
+        device          TEXT NOT NULL DEFAULT '{}',
+        passed          INTEGER NOT NULL CHECK (passed IN (0, 1)),
+        status          TEXT NOT NULL CHECK (status IN ('ok', 'failed')),
+        error           TEXT,
+        tecctl_version  TEXT NOT NULL,
+        started_at      TEXT NOT NULL,
+        finished_at     TEXT NOT NULL
+    )"""
+TUNE_JSON = ("gains", "verification", "device")
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of one file's bytes (a gains file)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def record_tune(db: CalibrationDB, *, serial: str | None, station: str | None = None,
+                lot: str | None = None, method: str | None, rule: str | None,
+                gains_path: str | Path | None, gains_sha256: str | None,
+                gains: dict[str, Any], verification: dict[str, Any], device: dict[str, Any],
+                passed: bool, status: str = "ok", error: str | None = None,
+                started_at: str | None = None) -> int:
+    """Insert one tune run (and touch its module) in one transaction; returns its id.
+    ``gains``: Kp, Ki, Kd, setpoint weight (A/K, A/(K·s), A·s/K); ``verification``: the
+    closed-loop check (:meth:`~tecctl.control.verify.Verification.to_dict`); ``device``: the
+    driver's ``describe()``."""
+    if serial is not None:
+        validate_serial(serial, "record: module serial")
+    finished = now_iso()
+    station = default_station(station)
+
+    def write(c: sqlite3.Connection) -> int:
+        c.execute(TUNES_SQL)
+        if serial is not None:
+            row = c.execute("SELECT lot FROM modules WHERE serial = ?", (serial,)).fetchone()
+            if row is None:
+                c.execute("INSERT INTO modules (serial, lot, first_seen, last_seen) "
+                          "VALUES (?, ?, ?, ?)", (serial, lot, finished, finished))
+            else:
+                c.execute("UPDATE modules SET lot = ?, last_seen = ? WHERE serial = ?",
+                          (lot if lot is not None else row["lot"], finished, serial))
+        cur = c.execute(
+            "INSERT INTO tunes (serial, station, lot, method, rule, gains_path, gains_sha256, "
+            "gains, verification, device, passed, status, error, tecctl_version, started_at, "
+            "finished_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (serial, station, lot, method, rule, _abs(gains_path), gains_sha256, _dumps(gains),
+             _dumps(verification), _dumps(device), int(passed), status, error, __version__,
+             started_at or finished, finished))
+        return int(cur.lastrowid or 0)
+
+    return db.transaction(write)
+
+
+def tunes(db: CalibrationDB, serial: str | None = None) -> list[dict[str, Any]]:
+    """Every tune run (of ``serial``), oldest first; none where nothing was ever tuned."""
+    have = db._rows("SELECT name FROM sqlite_master WHERE type = 'table' AND name = 'tunes'")
+    if not have:
+        return []
+    sql = "SELECT * FROM tunes" + (" WHERE serial = ?" if serial is not None else "")
+    rows = db._rows(sql + " ORDER BY id", (serial,) if serial is not None else ())
+    for r in rows:
+        for k in TUNE_JSON:
+            if isinstance(r.get(k), str):
+                r[k] = json.loads(r[k])
+        r["passed"] = bool(r["passed"])
+    return rows

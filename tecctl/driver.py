@@ -26,7 +26,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 from importlib.metadata import entry_points
 from types import TracebackType
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 from tecctl.clock import Clock, MonotonicClock
 from tecctl.errors import DriverError, DriverNotAvailable, LimitTrip
@@ -73,6 +73,8 @@ class Sample:
     ``current`` the actual output current the board reports (A); ``extra`` whatever else the board
     reports (sink temperature, voltage, status bits); ``truth`` only on the simulator: the true node
     temperatures and heat load, for scoring — never an input to a fit or a controller.
+    ``current_measured`` is False on a cycle that skipped the current readback
+    (:meth:`Driver.set_current_readback_every`): ``current`` is then the commanded current.
     """
 
     t: float
@@ -80,6 +82,7 @@ class Sample:
     current: float
     extra: dict[str, float] = field(default_factory=dict)
     truth: dict[str, float] | None = None
+    current_measured: bool = True
 
 
 class Driver(ABC):
@@ -120,6 +123,11 @@ class Driver(ABC):
         self._enabled = False
         self._setpoint = 0.0
         self.clamped_commands = 0
+        #: read the actual current on every this-many-th :meth:`read` (1: every one)
+        self.current_readback_every = 1
+        #: whether the last :meth:`set_current` needed a retried request (applied late)
+        self.command_retried = False
+        self.command_landed_at = math.nan
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Driver:
@@ -174,6 +182,7 @@ class Driver(ABC):
         self.runaway.reset()
         try:
             self._set_current(0.0)
+            self.command_landed_at = self._command_landing_time()
         finally:
             try:
                 self._set_output(False)
@@ -192,9 +201,20 @@ class Driver(ABC):
         if abs(amps) > lim:
             self.clamped_commands += 1
             amps = math.copysign(lim, amps)
+        retries = self._retried_requests()
         self._set_current(self._sign * amps)
+        self.command_retried = self._retried_requests() > retries
+        #: when the command reached the module (the driver's clock): the moment the current
+        #: changed, which a fit at sub-period precision needs (logged as ``t_cmd_s``)
+        self.command_landed_at = self._command_landing_time()
         self._setpoint = amps
         return amps
+
+    def _command_landing_time(self) -> float:
+        """When the last :meth:`_set_current` reached the module: now, by default (the
+        simulator, a link whose reply is negligible); a serial driver knows better (the end of
+        its request on the wire, before the board's reply)."""
+        return self.clock.now()
 
     @property
     def setpoint(self) -> float:
@@ -218,7 +238,9 @@ class Driver(ABC):
         (:mod:`tecctl.safety`). The current is in tecctl's sign convention whatever the wiring."""
         self._require_open()
         s = self._read()
-        if self._sign < 0:
+        if not s.current_measured:  # a skipped readback: what was commanded, tecctl's sign
+            s = replace(s, current=self._setpoint)
+        elif self._sign < 0:
             s = replace(s, current=-s.current)
         reason = None
         if not (math.isfinite(s.tc) and math.isfinite(s.current)):
@@ -238,10 +260,39 @@ class Driver(ABC):
             raise LimitTrip(reason)
         return s
 
-    def start_run(self, initial_tc: float | None = None) -> None:
-        """Begin one run of a profile. The simulator puts the module at rest at ``initial_tc``;
-        a real board cannot, and starts from wherever it is."""
-        return None
+    def start_run(self, initial_tc: float | None = None) -> bool:
+        """Begin one run of a profile; True when the module now *is* at rest at ``initial_tc``.
+        The simulator puts it there; a real board cannot, and starts from wherever the last run
+        left it (False, recorded in the log: the identification then carries each run's hidden
+        state over from the run before instead of assuming it settled)."""
+        return False
+
+    def cycle_cost_s(self) -> float:
+        """Seconds the link needs for one cycle of a loop (one :meth:`read` and one
+        :meth:`set_current`) before any host time: the bytes on the wire at the link's speed
+        plus the board's response latency. 0 for a link that costs nothing (the simulator);
+        a loop's period must leave room for it (:func:`tecctl.control.period.choose_period`)."""
+        return 0.0
+
+    def current_readback_cost_s(self) -> float:
+        """The part of :meth:`cycle_cost_s` (s) that reading the actual current takes and that a
+        cycle may skip (:meth:`set_current_readback_every`); 0 where the current comes with the
+        temperature (a status frame, the simulator) and skipping saves nothing."""
+        return 0.0
+
+    def set_current_readback_every(self, every: int) -> None:
+        """Read the actual current only on every ``every``-th :meth:`read` (the first included);
+        the others report the commanded current, ``current_measured`` False. The Tc window and
+        the runaway watch see every reading whatever ``every`` is: the watch runs on Tc and the
+        commanded current; the over-limit current check sees a measured current every
+        ``every`` readings. A driver whose readback costs nothing reads it every time."""
+        if not (isinstance(every, int) and every >= 1):
+            raise ValueError(f"current readback interval must be an integer >= 1, got {every!r}")
+        self.current_readback_every = every
+
+    def _retried_requests(self) -> int:
+        """Requests the link has retried so far (a driver without retries: 0)."""
+        return 0
 
     def describe(self) -> dict[str, Any]:
         """Self-description written into every log (board id, firmware, port, …)."""
@@ -270,6 +321,88 @@ class Driver(ABC):
     def _apply_current_limit(self, amps: float) -> None:
         """Write the limit into the board's own hardware limit, where it has one."""
         return None
+
+
+# -- optional capability: the board's own temperature loop --------------------------------------
+@dataclass(frozen=True)
+class BoardLoopSettings:
+    """What a board's own temperature controller runs on (``tecctl deploy`` writes it).
+
+    ``kp_a_per_k`` (A/K), ``ti_s`` and ``td_s`` (s) are the ISA-form PID's gains in tecctl's units:
+    Ki = Kp/Ti, Kd = Kp·Td (``ti_s`` = 0: no integral); ``target_c`` the setpoint (°C);
+    ``current_limit_a`` / ``voltage_limit_v`` the output stage's limits (None: leave the board's);
+    ``ramp_k_per_s`` the board's own setpoint ramp (K/s: its target moves toward ``target_c`` at
+    this rate; None: leave the board's, or, read back, a board that has none).
+    """
+
+    target_c: float
+    kp_a_per_k: float
+    ti_s: float
+    td_s: float
+    current_limit_a: float
+    voltage_limit_v: float | None = None
+    ramp_k_per_s: float | None = None
+
+    @classmethod
+    def from_gains(cls, kp: float, ki: float, kd: float, *, target_c: float,
+                   current_limit_a: float, voltage_limit_v: float | None = None,
+                   ramp_k_per_s: float | None = None) -> BoardLoopSettings:
+        """From tecctl's parallel gains (A/K, A/(K·s), A·s/K): Ti = Kp/Ki, Td = Kd/Kp."""
+        if not (kp > 0 and math.isfinite(kp)) or ki < 0 or kd < 0:
+            raise ValueError(f"a board PID needs Kp > 0 and Ki, Kd >= 0 (got Kp={kp:g}, "
+                             f"Ki={ki:g}, Kd={kd:g}): the ISA form has no pure I or D term")
+        return cls(target_c=target_c, kp_a_per_k=kp, ti_s=kp / ki if ki > 0 else 0.0,
+                   td_s=kd / kp, current_limit_a=current_limit_a, voltage_limit_v=voltage_limit_v,
+                   ramp_k_per_s=ramp_k_per_s)
+
+
+@runtime_checkable
+class OnBoardLoop(Protocol):
+    """A driver whose board runs its own temperature controller and can be handed the gains
+    (``tecctl deploy``). Optional: :func:`on_board_loop` tells a driver that lacks it.
+
+    While the board's loop runs the host only reads (:meth:`Driver.read`: the Tc window still
+    trips, and a trip or any way out of the driver's context turns the board's output off);
+    :meth:`release_running` is the one way to leave it running, on purpose.
+    """
+
+    def read_board_loop(self) -> BoardLoopSettings:
+        """What the board holds now (its voltage limit included)."""
+        ...
+
+    def write_board_loop(self, settings: BoardLoopSettings) -> dict[str, float]:
+        """Write ``settings`` into the board's RAM; returns what was written, by parameter."""
+        ...
+
+    def set_board_target(self, target_c: float) -> None: ...
+
+    def start_board_loop(self) -> None:
+        """Select the board's own temperature controller as the output's input, output on."""
+        ...
+
+    def stop_board_loop(self) -> None:
+        """Output off; the board keeps its own controller selected (what a flash then saves)."""
+        ...
+
+    def save_board_to_flash(self) -> None:
+        """Store the board's present configuration in its flash (wears it: on request only)."""
+        ...
+
+    def release_running(self) -> None:
+        """Close the link leaving the board's own loop running (refused unless it runs)."""
+        ...
+
+
+def on_board_loop(driver: Any) -> OnBoardLoop:
+    """``driver`` (an instance or class) as an :class:`OnBoardLoop`, or a DriverNotAvailable
+    naming the drivers that have one."""
+    ok = (issubclass(driver, OnBoardLoop) if isinstance(driver, type)
+          else isinstance(driver, OnBoardLoop))
+    if not ok:
+        name = getattr(driver, "name", type(driver).__name__)
+        raise DriverNotAvailable(f"driver {name!r} cannot run a loop on its board: deploy needs "
+                                 "a board with its own temperature controller (--driver mecom)")
+    return driver
 
 
 # -- registry ------------------------------------------------------------------------------

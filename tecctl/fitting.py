@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tecctl.errors import ConfigError
+from tecctl.errors import ConfigError, LogError
 
 #: ``TECCTL_GREYBOX_SEARCH=quick``: the grey-box search's narrow candidates only (the test
 #: suite's many fits on the library's presets); unset or anything else: the full search
@@ -96,6 +96,9 @@ class FitSummary:
     log_sha256: str = ""
     model_sha256: str = ""  # tecctl.db.artifact_sha256 of ``out``
     warnings: list[str] = field(default_factory=list)  # one line each, without "warning: "
+    #: where it was recorded ({"db", "run", "serial"}; None: not recorded); :func:`tecctl.api.fit`
+    #: sets it, the ``--json`` prints it as "record" beside :meth:`to_dict`
+    record: dict[str, Any] | None = None
 
     @property
     def verdict(self) -> str | None:
@@ -126,6 +129,7 @@ class FitInputs:
     pool_n: int  # the training pool's size (the 80 % split)
     n_budget: int  # the samples the budget draws from it
     log_sha256: str  # of the sweep as loaded (tecctl.db.sweep_sha256)
+    budget_s: float | None = None  # a sweep-time budget's seconds ("120s"); None: rows
 
     @property
     def budget_fraction(self) -> float:
@@ -137,7 +141,12 @@ def load_fit_inputs(log: str | Path, options: FitOptions) -> FitInputs:
     budget; raises a one-line :class:`~tecctl.errors.TecctlError` when any of them is bad."""
     from tecctl.db import sweep_sha256
     from tecctl.log import load_log
-    from tecctl.surrogate.features import build_dataset, parse_budget, train_val_split
+    from tecctl.surrogate.features import (
+        build_dataset,
+        parse_budget,
+        parse_time_budget,
+        train_val_split,
+    )
 
     options.check()
     log = Path(log)
@@ -146,11 +155,21 @@ def load_fit_inputs(log: str | Path, options: FitOptions) -> FitInputs:
     except ConfigError:
         h = None  # not a log: load_log says what is wrong with it
     sweep = load_log(log)
+    if (late := sweep.timing_problem()) is not None:
+        # the features and the grey-box fit take every row's current as held for exactly one
+        # period: a late row's was held longer, so a model would learn the wrong dynamics
+        raise LogError(f"{log}: {late}; fit refuses mis-timed rows: re-run the sweep on a "
+                       f"link that keeps its period")
+    if (frozen := sweep.sensor_problem()) is not None:
+        raise LogError(f"{log}: {frozen}; fit refuses a log that does not follow its module: "
+                       f"check the sensor's contact and wiring, then re-run the sweep")
     ds = build_dataset(sweep, u_mode=options.u_decimation)
-    pool_n = len(train_val_split(ds.n)[0])
-    n_budget = parse_budget(options.budget, pool_n)
-    return FitInputs(log=log, sweep=sweep, dataset=ds, pool_n=pool_n, n_budget=n_budget,
-                     log_sha256=h if h is not None else sweep_sha256(log))
+    pool = train_val_split(ds.n)[0]
+    pool_times = None if ds.t_sweep is None else ds.t_sweep[pool]
+    n_budget = parse_budget(options.budget, len(pool), pool_times)
+    return FitInputs(log=log, sweep=sweep, dataset=ds, pool_n=len(pool), n_budget=n_budget,
+                     log_sha256=h if h is not None else sweep_sha256(log),
+                     budget_s=parse_time_budget(options.budget))
 
 
 def refuse_nonempty_out(out: str | Path, force: bool, inputs: Sequence[str | Path] = ()) -> None:
@@ -214,7 +233,8 @@ def _fit_into(inputs: FitInputs, out: Path, options: FitOptions, stage: FitProgr
     if options.greybox:
         stage("greybox", 0.0)
         greybox, gb_report = identify_greybox(inputs.sweep, inputs.budget_fraction, options.seed,
-                                              warnings)
+                                              warnings, progress=_greybox_progress(stage),
+                                              budget_s=inputs.budget_s)
         stage("greybox", 1.0)
     plots = Path(options.plots) if options.plots is not None else None
     models = {v: _fit_variant(inputs, v, out / v if options.model == "both" else out, options,
@@ -231,7 +251,7 @@ def _fit_into(inputs: FitInputs, out: Path, options: FitOptions, stage: FitProgr
         summary.acceptance = evaluate(
             AcceptanceSpec.from_dict(options.accept), summary.to_dict(), out, meta.get("module"),
             meta.get("preset"), step_plot=plots / "step.png" if plots is not None else None,
-            sweep=inputs.sweep)
+            sweep=inputs.sweep, progress=lambda _check, f: stage("accept", f))  # its loop
         stage("accept", 1.0)
     if sweep_sha256(inputs.log) != inputs.log_sha256:
         raise ConfigError(f"sweep {inputs.log} changed while it was being fitted")
@@ -278,11 +298,32 @@ def _fit_variant(inputs: FitInputs, variant: str, dest: Path, options: FitOption
                     tensors_sha256=tensors_sha256(dest))
 
 
-def identify_greybox(sweep: Any, fraction: float, seed: int, warnings: list[str]
+#: where each step of the grey-box search (:func:`tecctl.estimate.search.search`) sits in its
+#: progress row: (start, share) of the whole, roughly as long as each takes
+_GREYBOX_STEPS = {"screen": (0.0, 0.3), "refine": (0.3, 0.5), "fallback": (0.8, 0.1),
+                  "analysis": (0.9, 0.1), "done": (1.0, 0.0)}
+
+
+def _greybox_progress(stage: FitProgress) -> FitProgress:
+    """The search's ``(step, fraction)`` as the fit's one ``greybox`` stage, never going back."""
+    shown = [0.0]
+
+    def show(step: str, fraction: float) -> None:
+        start, share = _GREYBOX_STEPS.get(step, (shown[0], 0.0))
+        shown[0] = max(shown[0], min(0.99, start + share * fraction))
+        stage("greybox", shown[0])
+
+    return show
+
+
+def identify_greybox(sweep: Any, fraction: float, seed: int, warnings: list[str],
+                     progress: FitProgress | None = None, budget_s: float | None = None
                      ) -> tuple[dict[str, Any] | None, dict[str, Any]]:
-    """Identify the three-node grey-box model on ``fraction`` of the sweep: (the artifact's
+    """Identify the three-node grey-box model on ``fraction`` of the sweep, or on its first
+    ``budget_s`` seconds (a time budget: ``fraction`` is then ignored): (the artifact's
     ``greybox`` entry, or None when it failed; the report). A failure, or parameters at their
-    bounds, is a line appended to ``warnings``, never an error."""
+    bounds, is a line appended to ``warnings``, never an error. ``progress(step, fraction)``:
+    the identification's search (its step's name and how far it is)."""
     import numpy as np
 
     from tecctl.estimate.greybox import identify
@@ -291,8 +332,9 @@ def identify_greybox(sweep: Any, fraction: float, seed: int, warnings: list[str]
     # the structure search by default; ``quick`` (narrow candidates only) for the test suite
     quick = os.environ.get(GREYBOX_SEARCH_ENV, "").strip().lower() == "quick"
     try:
-        res = identify(sweep, budget=None if fraction >= 1.0 else fraction, seed=seed,
-                       quick=quick)
+        res = identify(sweep, budget=None if fraction >= 1.0 or budget_s is not None
+                       else fraction, seed=seed, quick=quick, progress=progress,
+                       budget_s=budget_s)
     except (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError) as exc:
         warnings.append(f"grey-box identification failed ({exc}); stored none")
         return None, {"ok": False, "error": str(exc)}

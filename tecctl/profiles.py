@@ -12,7 +12,8 @@ A profile is either an explicit list of runs::
     initial_tc = 25.0          # °C, where the simulator starts the run (optional)
     amplitude = 1.0            # kind-specific parameters ...
 
-or a generated mix (the paper's calibration recipe, section 4.1)::
+or designed per module from a probe of it (``[design]``, :mod:`tecctl.design`; the ``line``
+profile), or a generated mix (the paper's calibration recipe, section 4.1)::
 
     [generate]
     runs = 80
@@ -213,6 +214,10 @@ def build_profile(doc: dict[str, Any], source: str, seed: int | None = None,
     seed = int(doc.get("seed", 0)) if seed is None else seed
     rng = np.random.default_rng(seed)
     specs: list[dict[str, Any]] = []
+    if "design" in doc:
+        raise ConfigError(f"{source}: profile {name!r} is designed per module from a probe of "
+                          "the module (tecctl.design): `tecctl excite` runs the probe on the "
+                          "driver and designs it there")
     if "generate" in doc:
         g = doc["generate"]
         try:

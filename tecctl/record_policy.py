@@ -54,6 +54,35 @@ def module_lock(db: CalibrationDB, serial: str) -> AbstractContextManager[None]:
                             "wait for it to finish")
 
 
+#: FitOptions fields that do not change the model a fit writes (where plots go; torch threads,
+#: which a batch pins to one anyway)
+NOT_SETTINGS = ("plots", "threads")
+
+
+def fit_settings(options: Any) -> dict[str, Any]:
+    """What a model depends on besides its sweep: a :class:`~tecctl.fitting.FitOptions` as a
+    JSON-able dict, less :data:`NOT_SETTINGS` (recorded with each fit; compared by
+    :func:`current_model`)."""
+    from dataclasses import asdict
+
+    return json.loads(json.dumps({k: v for k, v in asdict(options).items()
+                                  if k not in NOT_SETTINGS}, sort_keys=True))
+
+
+def current_model(db: CalibrationDB, serial: str, log_sha256: str,
+                  settings: dict[str, Any]) -> dict[str, Any] | None:
+    """The module's standing fit when it is current — made from a sweep with this content hash
+    and with these :func:`fit_settings`, its model still on disk — else None (a batch refits
+    only what is not current)."""
+    cur = db.current_fit(serial)
+    if cur is None or cur["log_sha256"] != log_sha256:
+        return None
+    if (cur.get("details") or {}).get("fit_settings") != settings:
+        return None
+    model = cur.get("model_path")
+    return cur if model and Path(model).is_dir() else None
+
+
 def precheck_fit(db: CalibrationDB, log: str | Path, serial: str | None, force: bool) -> str:
     """Refuse what would overwrite or misattribute a record (unless ``force``); the sweep's hash.
 
@@ -88,12 +117,16 @@ def record_fit(db: CalibrationDB, *, serial: str | None, log: str | Path, out: s
                budget: str, summary: dict[str, Any] | None, acceptance: dict[str, Any] | None,
                log_sha256: str | None, model_sha256: str | None, station: str | None,
                lot: str | None, force: bool, started_at: str | None = None,
-               error: str | None = None, extra: dict[str, Any] | None = None) -> int:
+               error: str | None = None, extra: dict[str, Any] | None = None,
+               settings: dict[str, Any] | None = None) -> int:
     """One fit's record (ok with metrics and verdict, or failed with its error); the run id.
 
-    ``summary`` is a :meth:`FitSummary.to_dict` (None for a failed fit)."""
+    ``summary`` is a :meth:`FitSummary.to_dict` (None for a failed fit); ``settings`` its
+    :func:`fit_settings` (what :func:`current_model` compares)."""
     metrics: dict[str, Any] = {}
     details: dict[str, Any] = dict(extra or {})
+    if settings is not None:
+        details["fit_settings"] = settings
     if summary is not None:
         metrics = {v: r["metrics"] for v, r in summary.get("models", {}).items()}
         if summary.get("greybox") is not None:
@@ -150,7 +183,8 @@ class SingleFitRecord:
             self.db = None
         self._locks.close()
 
-    def finish(self, summary: FitSummary, budget: str) -> dict[str, Any] | None:
+    def finish(self, summary: FitSummary, budget: str,
+               settings: dict[str, Any] | None = None) -> dict[str, Any] | None:
         """Record the fit (and close the database); the summary's ``record`` entry (None when
         recording is off)."""
         if self.db is None:
@@ -160,7 +194,8 @@ class SingleFitRecord:
                              budget=budget, summary=summary.to_dict(),
                              acceptance=summary.acceptance, log_sha256=self.log_sha256,
                              model_sha256=summary.model_sha256, station=self.station,
-                             lot=self.lot, force=self.force, started_at=self.started)
-            return {"db": str(self.db.path), "run": run, "serial": self.serial}
+                             lot=self.lot, force=self.force, started_at=self.started,
+                             settings=settings)
+            return {"db": str(self.db.path), "run": run, "module": self.serial}
         finally:
             self.close()

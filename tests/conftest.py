@@ -16,7 +16,9 @@ RECORD_OFF = {"TECCTL_DB": "none", "TECCTL_ACCEPT": "none",
               # the CLI fits of the suite run the grey-box search's quick form (narrow candidates
               # only); the search itself is tested by tests/test_greybox.py and the slow
               # tests/test_identify_search.py, which call it directly
-              "TECCTL_GREYBOX_SEARCH": "quick"}
+              "TECCTL_GREYBOX_SEARCH": "quick",
+              # every --json any test prints is checked against its schema (tecctl.outputs)
+              "TECCTL_STRICT_JSON": "1"}
 
 
 def pytest_configure(config: pytest.Config) -> None:

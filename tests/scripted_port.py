@@ -70,22 +70,28 @@ class BoardLink:
     virtual time: each reply is due when the board sends it (a ``delay`` fault holds it and
     everything behind it, as a busy single-threaded board would); a ``disconnect`` fault or
     :meth:`unplug` breaks the link (every later read or write raises, as pyserial's socket port
-    does); the board ticks (plant, watchdog) whenever the host touches the port or waits on it.
+    does); a new connection after a ``disconnect`` works again, as the TCP server accepts the next
+    client, while an unplugged cable stays unplugged; the board ticks (plant, watchdog) whenever
+    the host touches the port or waits on it.
     """
 
-    def __init__(self, board: Any) -> None:
+    def __init__(self, board: Any, clock: Clock | None = None) -> None:
         self.board = board
-        self.clock: Clock = board.board.clock
+        # a line of several boards (MeComLine) shares one clock, given here
+        self.clock: Clock = clock or board.board.clock
         self.pending: deque[tuple[float, bytes]] = deque()
         self.lost: str | None = None
+        self._hung_up = False  # the board closed the connection (a disconnect fault)
 
     def unplug(self, reason: str = "device reports readiness to read but returned no data "
                                    "(device disconnected or multiple access on port?)") -> None:
         """Pull the cable (the default reason is pyserial's own message for a vanished tty)."""
-        self.lost = reason
+        self.lost, self._hung_up = reason, False
 
     def connect(self) -> None:
         self.pending.clear()  # replies in flight to an earlier connection are gone
+        if self._hung_up:
+            self.lost, self._hung_up = None, False
 
     def _check(self) -> None:
         if self.lost is not None:
@@ -97,7 +103,7 @@ class BoardLink:
         due = self.clock.now()
         for out in self.board.feed(data):
             if out.disconnect:
-                self.lost = "socket disconnected"
+                self.lost, self._hung_up = "socket disconnected", True
                 return
             due = max(due, self.pending[-1][0] if self.pending else due) + out.delay
             if out.data:

@@ -67,7 +67,10 @@ def test_sensor_offset_moves_the_reading_not_the_plant() -> None:
 @pytest.fixture(scope="module")
 def butterfly_sweeps(tmp_path_factory: pytest.TempPathFactory) -> dict[str | None, object]:
     root = tmp_path_factory.mktemp("acc")
-    return {d: simulated_sweep("butterfly", "SN0002", root / str(d), defect=d, duration=400.0)
+    # the whole calibration-small sweep (a second each on sim): the specs' windows are measured
+    # on it, and a truncated sweep measures the sink's time constant differently (400 s: 3.40 s
+    # against 2.60 s for the whole sweep on SN0002, outside the 30-golden window)
+    return {d: simulated_sweep("butterfly", "SN0002", root / str(d), defect=d)
             for d in (None, *DEFECTS)}
 
 
@@ -86,7 +89,7 @@ def test_each_defect_is_rejected_by_the_family_spec(butterfly_sweeps: dict, tmp_
 
 
 def test_a_healthy_foreign_module_is_not_rejected(tmp_path: Path) -> None:
-    sweep = simulated_sweep("four-node", "SN0005", tmp_path / "s", duration=400.0)
+    sweep = simulated_sweep("four-node", "SN0005", tmp_path / "s")
     acc = evaluate(load_spec("four-node"), {}, tmp_path, "SN0005", sweep=sweep)
     assert acc["verdict"] != "reject", [c for c in acc["checks"] if c["status"] == "fail"]
     # no fit, so no validated model: the closed loop is skipped, never run on a twin
@@ -179,6 +182,9 @@ def test_accept_runs_the_closed_loop_on_the_module_through_the_driver(
     assert loop["run_on"] == "module" and loop["driver"] == "sim"
     assert loop["module"] == "SN0002" and loop["controller"] == "arxk+pid+pull"
     assert loop["settling_s"] <= 30
+    # the report's note says "never settled" only on a loop that did not (it was on every row)
+    settle = next(c for c in acc["checks"] if c["check"].startswith("settling_s["))
+    assert settle["status"] == "pass" and settle["detail"] == ""
     # the same spec without --model: the controller's surrogate is missing, so not accepted
     code, out, _ = _accept_cli(str(sweep), "--accept", str(spec), "--driver", "sim", "--json")
     assert code == EXIT_MODEL_UNIDENTIFIED
@@ -382,13 +388,45 @@ def test_combined_spec_parsing(tmp_path: Path) -> None:
 def test_every_family_spec_has_its_combined_checks() -> None:
     """The family specs carry the hot- and cold-side T² checks from the golden modules at
     the stated Bonferroni share of 1e-3; the generic spec carries none (no one population)."""
+    import re
+
     from tecctl.acceptance.combined import t2_limit
     from tecctl.plant.foreign import FAMILIES
 
     assert load_spec("default").combined == {}
     for fam in ("paper", "butterfly", *FAMILIES):
-        combined = load_spec(fam).combined
+        spec = load_spec(fam)
+        combined = spec.combined
         assert set(combined) == {"hot_side", "cold_side"}, fam
+        # 30 golden modules, less those whose sweep tripped the laser-safe window (named)
+        excluded = re.findall(r"SN9\d{3}", spec.description.split("excluded")[0].split("(")[-1]
+                              ) if "excluded" in spec.description else []
         for check in combined.values():
-            assert check.golden_modules == 10 and check.false_reject == pytest.approx(5e-4)
-            assert check.max_t2 == pytest.approx(t2_limit(len(check.measurements), 10, 5e-4))
+            assert check.golden_modules == 30 - len(excluded), (fam, excluded)
+            assert check.false_reject == pytest.approx(5e-4)
+            assert check.max_t2 == pytest.approx(t2_limit(len(check.measurements),
+                                                          check.golden_modules, 5e-4))
+
+
+def test_the_closed_loop_check_reports_its_progress(tmp_path: Path) -> None:
+    """`tecctl accept`'s closed loop takes seconds (a minute on a board): the library reports
+    it as it runs, through the scenario from 0 to 1, named after the check."""
+    from tecctl import api
+
+    sweep = simulated_sweep("paper", "SN0004", tmp_path / "s", duration=400)
+    api.fit(sweep.path, tmp_path / "m", model="arxk", greybox=False, accept="none", record=None)
+    scen = tmp_path / "step10.toml"
+    scen.write_text('name = "step10"\ndescription = "a 10 s step"\nduration = 10.0\n'
+                    'initial_tc = 25.0\nsetpoints = [[0.0, 25.0], [1.0, 26.0]]\n')
+    spec = tmp_path / "loop.toml"
+    spec.write_text(f'name = "loop"\n[closed_loop]\ncontroller = "surrogate+pid"\n'
+                    f'scenario = "{scen}"\nmax_settling_s = 30\n')
+    seen: list[tuple[str, float]] = []
+    acc = evaluate(load_spec(spec), {}, tmp_path / "m", "SN0004", "paper",
+                   driver=api.driver("sim", module="SN0004").build(),
+                   progress=lambda check, f: seen.append((check, f)))
+    assert acc["closed_loop"] is not None and acc["closed_loop"]["run_on"] == "module"
+    assert {c for c, _ in seen} == {"closed loop surrogate+pid " + str(scen)}
+    fractions = [f for _, f in seen]
+    assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == 1.0
+    assert len(set(fractions)) > 5  # it moves while the loop runs, not only at its ends

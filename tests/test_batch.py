@@ -118,12 +118,36 @@ def test_cli_batch_bad_sweep_refit_and_summary(sweeps: list[Path], tmp_path: Pat
     assert "NaN" in by["SN0666"]["error"] and by["SN0001"]["verdict"] == "pass"
     assert (tmp_path / "models" / "SN0003" / "meta.json").is_file()
     assert "1 of 3 modules failed: SN0666" in " ".join(res.stderr.split())
-    # the same batch again without --force: the two fitted modules are refused, per module
+    # the same batch again: the two fitted modules are current and skipped, the bad sweep
+    # fails again, and each error is printed once
     again = CliRunner().invoke(app, args)
-    assert again.exit_code == 1
+    assert again.exit_code == 1, again.output
     text = " ".join(again.stderr.split())
-    assert text.count("was already fitted") == 2 and "3 of 3 modules failed" in text
+    assert text.count("current: fit run") == 2 and "1 of 3 modules failed: SN0666" in text
+    assert " ".join(again.output.split()).count("NaN or infinite") == 1
+    assert "2 current (skipped)" in " ".join(again.stdout.split())
+    with CalibrationDB(tmp_path / "c.db") as db:  # nothing was fitted again
+        assert all(len([r for r in db.runs(sn, "fit") if r["status"] == "ok"]) == 1
+                   for sn in ("SN0001", "SN0003"))
+    # the good ones alone, as a line script re-runs them: exit 0 (they stay accepted)
+    good = [a for a in args if a != str(bad)]
+    res = CliRunner().invoke(app, [*good, "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["skipped"] == 2 and summary["fitted"] == 0 and summary["accepted"] == 2
+    # other settings are not current: refused as a refit (the record keeps the first fit)
+    other = [*good[:good.index("--max-epochs") + 1], "3", *good[good.index("--max-epochs") + 2:]]
+    res = CliRunner().invoke(app, other)
+    assert res.exit_code == 1 and "was already fitted" in " ".join(res.stderr.split())
+    # --refit fits them again and supersedes the earlier fits
+    res = CliRunner().invoke(app, [*good, "--refit", "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["fitted"] == 2
+    with CalibrationDB(tmp_path / "c.db") as db:
+        for sn in ("SN0001", "SN0003"):
+            ok = [r for r in db.runs(sn, "fit") if r["status"] == "ok"]
+            assert len(ok) == 2 and ok[0]["superseded_by"] == ok[1]["id"]
     res = CliRunner().invoke(app, ["modules", "list", "--db", str(tmp_path / "c.db"), "--json"])
-    rows = {r["serial"]: r for r in json.loads(res.stdout)}
+    rows = {r["module"]: r for r in json.loads(res.stdout)["modules"]}
     assert rows["SN0001"]["verdict"] == "pass" and rows["SN0666"]["verdict"] is None
     assert rows["SN0666"]["failed_runs"] == 2 and not math.isnan(rows["SN0003"]["r2"]["pinn"])

@@ -31,6 +31,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner, Result
 
@@ -38,7 +39,7 @@ from tecctl.cli import app
 from tecctl.commands.emulate import make_emulator
 from tecctl.control.loop import CONTROL_COLUMNS
 from tecctl.log import load_log
-from tecctl.log.writer import BASE_COLUMNS, TRUTH_COLUMNS
+from tecctl.log.writer import BASE_COLUMNS, TIME_COLUMNS, TRUTH_COLUMNS
 
 TRANSPORTS = ("mecom-tcp", "mecom-pty", "ascii-tcp", "can-virtual")
 _chan = (f"tecctl-boards-e2e-{k}" for k in itertools.count())
@@ -86,7 +87,9 @@ def board(transport: str) -> Iterator[tuple[list[str], dict[str, Any]]]:
     else:
         emu = make_emulator(kind, tcp=None if transport.endswith("pty") else 0,
                             pty=transport.endswith("pty"))
-        link = ["--driver", kind, "--port", emu["where"]]
+        # the emulator carries bytes instantly: cost the link as a fast line, so a 100 Hz sweep
+        # is one it carries (at the drivers' default baud `excite` refuses it, tests/test_timing2)
+        link = ["--driver", kind, "--port", emu["where"], "--baud=460800"]
     try:
         yield link, emu
     finally:
@@ -111,7 +114,7 @@ def check_sweep(result: Result, out: Path, samples: int) -> None:
     assert log.n_samples == samples and not log.has_truth
     # a board has no simulator truth; it logs its sink temperature and voltage where it reports
     # them (NaN where not: acceptance's physical checks then say they could not run)
-    assert list(log.data) == [*BASE_COLUMNS, "t_sink_c", "v_meas_v"]
+    assert list(log.data) == [*BASE_COLUMNS, *TIME_COLUMNS, "t_sink_c", "v_meas_v"]
     assert not any(c in log.data for c in TRUTH_COLUMNS)
     assert log.meta["device"]["driver"] == log.meta["driver"]
 
@@ -139,13 +142,23 @@ def check_control(result: Result, log_dir: Path, controller: str, duration: floa
         assert math.isfinite(row[key]) and row[key] >= 0, (key, row[key])
     assert row["scored_on"] == "measured Tc"
     assert row["rmse_mk"] < 1000.0, row  # the loop controlled something (the step is 300 mK)
-    n = round(duration / 0.01)
     log = load_log(log_dir)
+    period = log.period  # the period the run chose for its link (`--period auto`)
+    assert period == pytest.approx(summary["period_s"]) and row["period_ms"] == 1e3 * period
+    n = round(duration / period)
     assert log.n_samples == n and log.meta["complete"] and log.meta["end_reason"] == "completed"
-    assert list(log.data) == BASE_COLUMNS + CONTROL_COLUMNS
+    assert list(log.data) == BASE_COLUMNS + TIME_COLUMNS + CONTROL_COLUMNS
     assert log.meta["kind"] == "control" and log.meta["controller"] == controller
     assert log.meta["device"]["driver"] == log.meta["driver"]
-    assert log.data["t_s"][-1] == pytest.approx((n - 1) * 0.01)
+    assert log.data["t_s"][-1] == pytest.approx((n - 1) * period)
+    # each sample's measured time is when it was taken: after its schedule, or (CAN: a status
+    # frame that arrived before it, reused while no newer one came) before it, then marked
+    # late where that was more than the tolerance
+    lag = log.data["t_meas_s"] - log.data["t_s"]
+    if log.meta["driver"] != "can":
+        assert np.all(lag >= -1e-6)
+    tol = log.meta["late_tolerance_s"]
+    assert np.all((np.abs(lag) <= tol) | (log.data["late"] == 1))
     assert abs(log.data["i_set_a"]).max() <= 1.5 + 1e-9
     return row
 

@@ -77,7 +77,11 @@ def control(rig: Rig, tmp: Path, *extra: str, start: float = 25.7, step: float =
             duration: float = 8.0) -> Result:
     (tmp / "s.toml").write_text(SCENARIO.format(duration=duration, start=start,
                                                 end=start + step))
-    return invoke("control", "-c", "pid", "--driver", "mecom", *rig.cli_options, "-s",
+    # costed as a fast line (the scripted link is instant): the paper PID runs at its 10 ms
+    # design period, as these polarity checks assume (`--period auto` would choose 50 ms at
+    # the default 57600 baud, where the paper gains overshoot)
+    return invoke("control", "-c", "pid", "--driver", "mecom", *rig.cli_options, "--baud=460800",
+                  "-s",
                   str(tmp / "s.toml"), "--preroll", "2", "--log", str(tmp / "log"), "--force",
                   "--json", *extra)
 
@@ -248,3 +252,19 @@ def test_commission_on_a_frozen_sensor_finds_no_response() -> None:
         assert "does not see this module" in res.failure()
     finally:
         rig.close()
+
+
+def test_accept_on_a_reversed_board_stops_before_its_closed_loop(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """``accept --driver``: the closed-loop check drives the module, so the commissioning check
+    runs first (exit 9, output off, the cold side never moved 1 K), as for control and tune."""
+    r = invoke("excite", "--profile", "quick", "--out", str(tmp_path / "sweep"), "--json")
+    assert r.exit_code == 0, r.output
+    (tmp_path / "spec.toml").write_text('name = "loop-only"\n[closed_loop]\ncontroller = "pid"\n'
+                                        'scenario = "step"\nmax_settling_s = 30.0\n')
+    with board(monkeypatch, leads="reversed", initial_tc=33.0) as (rig, truth):
+        r = invoke("accept", str(tmp_path / "sweep"), "--accept", str(tmp_path / "spec.toml"),
+                   "--driver", "mecom", *rig.cli_options)
+        assert r.exit_code == EXIT_CHECK_FAILED, r.output
+        assert "--polarity reversed" in r.output and "Traceback" not in r.output
+        assert truth.excursion < 1.0 and not rig.output_live()

@@ -183,6 +183,25 @@ def test_limit_trip_in_the_loop_disables_the_output() -> None:
     assert not drv.output_enabled and drv.applied_current() == 0.0
 
 
+def test_the_logs_durable_writes_happen_with_the_output_off(tmp_path) -> None:
+    """The begin/end-of-run meta.json writes are fsynced (a busy disk stretches them past a
+    board's 0.5 s watchdog): the output is enabled only after the first and disabled before the
+    last, so the board is never left unattended with its output on while the host writes."""
+    from tecctl.control.loop import CONTROL_COLUMNS
+    from tecctl.log.writer import LogWriter
+
+    drv = SimDriver(preset="paper")
+    writer = LogWriter(tmp_path / "log", {"kind": "control"}, with_truth=True,
+                       extra_columns=CONTROL_COLUMNS)
+    seen: list[bool] = []
+    writer.meta_writer = lambda path, text: seen.append(drv.output_enabled)
+    with drv:
+        run_closed_loop(drv, PidController(), load_scenario("step"), writer=writer)
+        assert not drv.output_enabled and drv.applied_current() == 0.0
+    writer.close(True)
+    assert seen == [False, False]
+
+
 def test_control_cli_compare_json_and_log(tmp_path) -> None:
     res = runner.invoke(app, ["control", "--compare", "pid,is-pid", "-s", "step", "--module",
                               "SN0002", "--json", "--log", str(tmp_path / "log")])

@@ -84,7 +84,9 @@ def test_newer_schema_is_refused_untouched(tmp_path: Path, runner: CliRunner) ->
 
 
 def _writer(path: str, wid: int, n: int) -> None:
-    with CalibrationDB(path, timeout_s=0.05, retries=60) as db:  # short timeout: retries work
+    # a wait long enough for a loaded 2-core machine (0.05 s failed there once): the test is
+    # about four writers never corrupting the record, not about how long one waits
+    with CalibrationDB(path, timeout_s=5.0, retries=60) as db:
         for k in range(n):
             db.record("control" if k % 2 else "excite", serial=f"SN{wid:02d}{k % 5}",
                       station=f"st{wid}", lot="L1", metrics={"w": wid, "k": k},
@@ -123,7 +125,7 @@ def test_fit_records_refit_refused_changed_sweep_refused(tmp_path: Path,
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     assert summary["acceptance"]["verdict"] == "pass"
-    assert summary["record"]["serial"] == "SN0101"
+    assert summary["record"]["module"] == "SN0101"
     m1_hash = artifact_sha256(m1)
 
     # fitted twice without --force: refused, nothing written or overwritten
@@ -169,8 +171,8 @@ def test_fit_records_refit_refused_changed_sweep_refused(tmp_path: Path,
 
     res = runner.invoke(app, ["modules", "list", "--db", dbp, "--json"])
     assert res.exit_code == 0, res.output
-    (row,) = json.loads(res.stdout)
-    assert row["serial"] == "SN0101" and row["verdict"] == "fail" and row["lot"] == "L42"
+    (row,) = json.loads(res.stdout)["modules"]
+    assert row["module"] == "SN0101" and row["verdict"] == "fail" and row["lot"] == "L42"
     assert row["failed_checks"] == ["validation_r2[pinn]"] and row["fits"] == 2
     res = runner.invoke(app, ["modules", "show", "SN0101", "--db", dbp])
     assert res.exit_code == 0 and "superseded" in res.stdout

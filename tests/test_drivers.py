@@ -635,6 +635,6 @@ def test_drivers_command_lists_entry_points(plugin: None) -> None:
 
     result = CliRunner().invoke(app, ["drivers", "--json"])
     assert result.exit_code == 0, result.output
-    listed = json.loads(result.stdout)
+    listed = json.loads(result.stdout)["drivers"]
     assert "fakeboard" in listed and "sim" in listed
     assert listed["sim"]["target"] == "tecctl_drivers.sim:SimDriver"

@@ -58,7 +58,11 @@ def test_fit_stores_and_reloads_the_greybox_model(fitted: tuple[Path, dict[str, 
     meta = json.loads((out / "meta.json").read_text())
     back = load_greybox(out)
     assert isinstance(back, GreyBoxResult)
-    assert back.params.to_dict() == meta["greybox"]["params"] == gb["params"]
+    assert back.params.to_dict() == meta["greybox"]["params"]
+    # the --json figures are the stored ones to its 7 significant digits (tecctl.outputs)
+    from tecctl.outputs import rounded
+
+    assert rounded(meta["greybox"]["params"]) == gb["params"]
     # a `--model both` layout: found through OUT/pinn
     both = tmp_path / "both"
     shutil.copytree(out, both / "pinn")

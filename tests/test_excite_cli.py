@@ -13,7 +13,7 @@ from typer.testing import CliRunner, Result
 from tecctl.cli import app
 from tecctl.driver import Sample
 from tecctl.log import load_log
-from tecctl.log.writer import BASE_COLUMNS, TRUTH_COLUMNS
+from tecctl.log.writer import BASE_COLUMNS, TIME_COLUMNS, TRUTH_COLUMNS
 from tecctl_drivers.sim import SimDriver
 
 
@@ -77,7 +77,7 @@ def test_excite_json_writes_a_valid_log(runner: CliRunner, tmp_path: Path,
                "--json")
     assert r.exit_code == 0, r.output
     summary = json.loads(r.stdout)
-    assert summary["path"] == str(out)
+    assert summary["log"] == str(out)
     assert summary["samples"] == 750
     assert summary["runs"] >= 1 and summary["duration_s"] == pytest.approx(75.0)
     assert summary["complete"] is True and summary["module"] == "SN0001"
@@ -85,7 +85,7 @@ def test_excite_json_writes_a_valid_log(runner: CliRunner, tmp_path: Path,
     assert log.n_samples == 750 and len(log.runs()) == summary["runs"]
     # the sweep logs the board's sink temperature and terminal voltage beside the object's (NaN where
     # a board does not report them): what acceptance's model-independent checks measure
-    assert list(log.data) == BASE_COLUMNS + TRUTH_COLUMNS + ["t_sink_c", "v_meas_v"]
+    assert list(log.data) == BASE_COLUMNS + TIME_COLUMNS + TRUTH_COLUMNS + ["t_sink_c", "v_meas_v"]
     meta = log.meta
     assert meta["module"] == "SN0001" and meta["driver"] == "sim" and meta["preset"] == "paper"
     assert meta["profile"] == "calibration" and meta["sample_period_s"] == 0.1
@@ -313,7 +313,7 @@ def test_help_lists_the_commands(runner: CliRunner) -> None:
 def test_profiles_command(runner: CliRunner) -> None:
     r = runner.invoke(app, ["profiles", "--json"])
     assert r.exit_code == 0
-    assert "calibration" in json.loads(r.stdout)
+    assert "calibration" in json.loads(r.stdout)["profiles"]
 
 
 # ---------------------------------------------------------------------------------- end to end

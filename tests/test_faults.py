@@ -107,8 +107,20 @@ def test_fault_matrix(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, board: st
     assert st["board"].faults.fired, "the fault never fired"
     meta, rows = read_log(tmp_path / "log")
     assert meta["n_samples"] == len(rows)
+    # every row's measured time is when it was taken (the rig's clock), and a row taken more
+    # than the tolerance off its schedule is marked: a retried reply costs its 0.1 s timeout; a
+    # CAN reading is stamped when its status arrived, so one reused while the board sent none
+    # (stale) is older than its schedule, by at most the driver's 0.1 s timeout
+    tol = meta["late_tolerance_s"]
+    for r in rows:
+        lag = float(r["t_meas_s"]) - float(r["t_s"])
+        assert lag >= (-0.1 if board == "can" else 0.0) - 1e-6, r
+        assert int(r["late"]) == (abs(lag) > tol), r
     if code == OK:
         assert meta["complete"] and len(rows) == 10
+        assert meta["late_samples"] == sum(int(r["late"]) for r in rows), rows
+        if fault in ("drop", "delay") and board != "can":  # a reply waited out: late rows
+            assert meta["late_samples"] >= 1, rows
         return
     assert not meta["complete"]
     assert 0 < len(rows) < 10, "samples taken before the fault must be kept"
@@ -179,8 +191,11 @@ def run_control(board: str, faults: list[str], tmp: Path, monkeypatch: pytest.Mo
 
         monkeypatch.setattr(plant, "set_command", record)
         (tmp / "scenario.toml").write_text(SCENARIO)
+        # the scripted link carries bytes instantly: costed as a fast line, the loop keeps the
+        # 100 Hz (150 cycles) this matrix is scheduled for (`--period auto` would choose it)
+        fast = {"mecom": ["--baud=460800"], "ascii": ["--baud=115200"]}.get(board, [])
         result = CliRunner().invoke(app, [
-            "control", "-c", "pid", "--driver", board, *rig.cli_options, "--no-check",
+            "control", "-c", "pid", "--driver", board, *rig.cli_options, *fast, "--no-check",
             "--timeout", "0.1", "-s", str(tmp / "scenario.toml"), "--preroll", "0", "--log", str(tmp / "log"),
             "--force", "--json"])
         off = output_ends_off(rig)

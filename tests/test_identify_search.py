@@ -97,7 +97,7 @@ def test_the_serving_model_round_trips_and_reproduces_its_validation(
         model = res.state_model()
         runs = sweeps[name].runs()
         batch = make_batch(runs, [Segment(k, len(runs[k]["t_s"]))
-                                  for k in res.fit["holdout_runs"]])
+                                  for k in res.fit["holdout_runs"]], sweeps[name].run_starts())
         sim = simulate_model(model, batch, sweeps[name].period)
         rmse = 1e3 * float(np.sqrt(np.mean((sim[batch.mask] - batch.meas[batch.mask]) ** 2)))
         assert rmse == pytest.approx(res.validation_rmse_mk, rel=1e-9)

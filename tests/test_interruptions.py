@@ -25,6 +25,8 @@ import json
 import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -96,8 +98,10 @@ def command_args(command: str, link: str, out: Path) -> list[str]:
     if command == "excite":
         return ["excite", *rt, "--profile", "step", "--out", str(out)]
     if command == "control":
-        # a short unlogged pre-roll on a board (60 s by default); the step scenario runs 65 s
-        return ["control", *rt, "--scenario", "step", "--log", str(out), "--preroll", "0.5"]
+        # a short unlogged pre-roll on a board (60 s by default); the step scenario runs 65 s.
+        # -c pid: at a board link's period (20-25 ms) `auto` has no controller verified there
+        return ["control", "-c", "pid", *rt, "--scenario", "step", "--log", str(out),
+                "--preroll", "0.5"]
     return ["tune", *rt, "--out", str(out)]
 
 
@@ -201,3 +205,27 @@ def test_a_signal_after_the_cleanup_cannot_change_how_the_run_ends(
     assert code == 130, err
     assert "Traceback" not in err and "Aborted" not in err, err
     check_closed_log(out, "interrupted (Ctrl-C)")
+
+
+def test_ctrl_c_inside_code_run_from_a_string_still_exits_130(tmp_path: Path) -> None:
+    """CPython ends a process by re-raising SIGINT (-2) when a bare KeyboardInterrupt left code
+    that ``exec`` ran from a string, even one caught further out; a Ctrl-C during a lazy import
+    (dataclasses, namedtuple and scipy run such strings) made ``tune`` exit -2 under load. The
+    handler's own subclass is never marked: here the signal lands inside such code, every time,
+    in a module run as ``python -m`` (as ``tecctl`` is: a script's SystemExit skips the mark).
+    """
+    script = tmp_path / "ctrl_c_in_exec.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "import typer\n"
+        "from tecctl.commands.common import error_edge\n"
+        "try:\n"
+        "    with error_edge():\n"
+        "        exec('os.kill(os.getpid(), signal.SIGINT)\\n'\n"
+        "             'for _ in range(10 ** 8):\\n    pass\\n')\n"
+        "except typer.Exit as stop:\n"
+        "    sys.exit(stop.exit_code)\n")
+    done = subprocess.run([sys.executable, "-m", script.stem], env=tecctl_env(), cwd=tmp_path,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 130, done.stderr
+    assert "interrupted" in done.stderr and "Traceback" not in done.stderr

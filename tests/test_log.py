@@ -12,7 +12,7 @@ from tecctl import __version__
 from tecctl.driver import Sample
 from tecctl.errors import ConfigError, LogError
 from tecctl.log import LogWriter, load_log
-from tecctl.log.writer import BASE_COLUMNS, LOG_FORMAT, TRUTH_COLUMNS
+from tecctl.log.writer import BASE_COLUMNS, LOG_FORMAT, TIME_COLUMNS, TRUTH_COLUMNS
 
 PERIOD = 0.1
 META = {"kind": "sweep", "module": "SN0001", "driver": "sim", "preset": "butterfly",
@@ -43,7 +43,7 @@ def test_roundtrip_with_truth(tmp_path: Path) -> None:
     write_log(tmp_path / "log")
     log = load_log(tmp_path / "log")
     assert log.n_samples == 35
-    assert list(log.data) == BASE_COLUMNS + TRUTH_COLUMNS
+    assert list(log.data) == BASE_COLUMNS + TIME_COLUMNS + TRUTH_COLUMNS
     assert log.has_truth
     assert log.period == PERIOD
     meta = log.meta
@@ -65,7 +65,7 @@ def test_roundtrip_with_truth(tmp_path: Path) -> None:
 def test_roundtrip_without_truth(tmp_path: Path) -> None:
     write_log(tmp_path / "log", truth=False)
     log = load_log(tmp_path / "log")
-    assert list(log.data) == BASE_COLUMNS and not log.has_truth
+    assert list(log.data) == BASE_COLUMNS + TIME_COLUMNS and not log.has_truth
 
 
 def test_samples_reach_disk_before_close(tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ import pytest
 from tecctl.errors import ConfigError
 from tecctl.profiles import (
     WAVEFORMS,
+    Profile,
     build_profile,
     builtin_profile_files,
     list_profiles,
@@ -25,10 +26,23 @@ def test_the_paper_families_and_more_are_built_in() -> None:
             "calibration"} <= set(BUILTINS)
 
 
+def build(name: str, max_current: float = 1.5) -> Profile:
+    """A built-in profile; a designed one (``line``) from a probe of a simulated module."""
+    from tecctl.design import design_profile, is_designed, run_probe
+
+    doc = tomllib.loads(builtin_profile_files()[name].read_text())
+    if not is_designed(doc):
+        return load_profile(name, max_current=max_current)
+    from tecctl_drivers.sim import SimDriver
+
+    with SimDriver(preset="paper", module="SN0001") as drv:
+        return design_profile(doc, name, run_probe(drv, max_current), max_current)[0]
+
+
 @pytest.mark.parametrize("name", BUILTINS)
 def test_builtin_profile_builds_within_limits(name: str) -> None:
     doc = tomllib.loads(builtin_profile_files()[name].read_text())
-    prof = load_profile(name)
+    prof = build(name)
     assert prof.name == doc["name"] == name
     assert prof.description
     assert prof.sample_period == doc.get("sample_period", 0.1)
@@ -44,7 +58,7 @@ def test_builtin_profile_builds_within_limits(name: str) -> None:
 
 @pytest.mark.parametrize("name", BUILTINS)
 def test_builtin_profile_is_reproducible(name: str) -> None:
-    a, b = load_profile(name), load_profile(name)
+    a, b = build(name), build(name)
     for ra, rb in zip(a.runs, b.runs, strict=True):
         np.testing.assert_array_equal(ra.current, rb.current)
 
@@ -125,7 +139,7 @@ def test_duration_override_at_a_run_boundary() -> None:
 
 def test_max_current_clips_every_waveform() -> None:
     for name in BUILTINS:
-        prof = load_profile(name, max_current=0.25)
+        prof = build(name, max_current=0.25)
         assert max(float(np.max(np.abs(r.current))) for r in prof.runs) <= 0.25
 
 

@@ -215,6 +215,15 @@ class PlantBoard:
     def cold_side(self) -> float:
         """The measured cold-side temperature (°C), with sensor noise and any sensor fault."""
         self.advance()
+        return self._sensor_reading()
+
+    def cold_side_at(self, t: float) -> float:
+        """:meth:`cold_side` with the plant integrated only up to ``t`` (≤ the clock's now): a
+        board's own loop samples its sensor at its own instants between host requests."""
+        self.sim.advance(t, self.module_current())
+        return self._sensor_reading()
+
+    def _sensor_reading(self) -> float:
         if self.sensor_fault == "nan":
             return float("nan")
         if self.sensor_fault == "range":

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -195,6 +196,15 @@ def _check(name: str, value: float | None, op: str, limit: Any, detail: str = ""
             "status": "pass" if ok else "fail", "detail": detail}
 
 
+def _finite(value: Any) -> float | None:
+    """``value`` as a float, None when it is missing or not finite (a loop that never settled)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
 def _skip(name: str, op: str, limit: Any, why: str, kind: str = "module") -> dict[str, Any]:
     return {"check": name, "kind": kind, "value": None, "op": op, "limit": limit,
             "status": "skipped", "detail": why}
@@ -242,14 +252,17 @@ def verdict_of(checks: list[dict[str, Any]]) -> str:
 def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str | Path | None,
              serial: str | None, preset: str | None = "paper",
              step_plot: str | Path | None = None, *, sweep: Any = None,
-             driver: Any = None) -> dict[str, Any]:
+             driver: Any = None,
+             progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
     """Evaluate ``spec`` on one module: its sweep's physical measurements (``sweep``, a
     :class:`tecctl.log.SweepLog`; None: those checks skipped), its fit (``fit_summary``'s
     ``models`` and ``greybox``) and, if the spec asks, a closed-loop run on ``driver`` (a
     not yet open driver of the module itself) or else on the validated grey-box model's plant,
     with the controller's models from ``model_dir`` (None: a closed loop that needs one is
-    skipped, model-unidentified). Returns the stored acceptance entry: spec, verdict, checks, failed and skipped (check
-    names), the physical measurements and the closed-loop metrics."""
+    skipped, model-unidentified). ``progress(check, fraction)``: the closed-loop run's progress
+    through its scenario (``check`` names it: "closed loop CONTROLLER SCENARIO"), the one step
+    that takes seconds. Returns the stored acceptance entry: spec, verdict, checks, failed and
+    skipped (check names), the physical measurements and the closed-loop metrics."""
     checks: list[dict[str, Any]] = []
     measured: dict[str, float | None] = {}
     if spec.physical or spec.combined:
@@ -320,17 +333,24 @@ def evaluate(spec: AcceptanceSpec, fit_summary: dict[str, Any], model_dir: str |
             checks.extend(_skip(f"{k}[{label}]", "<=", lim, "no model directory for the "
                                 "controller", kind="model") for k, lim in limits)
         else:
+            def loop_progress(fraction: float) -> None:
+                if progress is not None:
+                    progress(f"closed loop {label}", fraction)
+
             try:
                 loop_metrics, plot_path = closed_loop_check(cl, model_dir, target, serial,
-                                                            preset, step_plot)
+                                                            preset, step_plot,
+                                                            progress=loop_progress)
             except ConfigError as exc:
                 # the controller could not be built (no such surrogate, no gains): the check
                 # did not run, so the module is not accepted on it
                 checks.extend(_skip(f"{k}[{label}]", "<=", lim, str(exc), kind="model")
                               for k, lim in limits)
             else:
-                checks.extend(_check(f"{k}[{label}]", loop_metrics.get(k), "<=", lim,
-                                     "never settled" if k == "settling_s" else "")
+                # "never settled" only where it did not (a NaN settling): not on every row
+                checks.extend(_check(f"{k}[{label}]", _finite(loop_metrics.get(k)), "<=", lim,
+                                     "never settled" if k == "settling_s"
+                                     and _finite(loop_metrics.get(k)) is None else "")
                               for k, lim in limits)
     return {"spec": {"name": spec.name, "source": spec.source, "sha256": spec.sha256},
             "verdict": verdict_of(checks),

@@ -3,6 +3,7 @@ on the validated model's plant (a ``sim`` driver built from the identified param
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +23,13 @@ def validated_model_driver(params: dict[str, Any], seed: int = 0) -> Any:
 
 
 def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, driver: Any,
-                      serial: str | None, preset: str | None, plot: str | Path | None = None
+                      serial: str | None, preset: str | None, plot: str | Path | None = None,
+                      progress: Callable[[float], None] | None = None
                       ) -> tuple[dict[str, Any], str | None]:
     """Run ``cl.controller`` on ``cl.scenario`` against ``driver`` (not yet open: the module, or
     the validated model's ``sim``) with the models in ``model_dir``; the scored metrics (and
-    the written plot's path)."""
+    the written plot's path). ``progress(fraction)``: how far through the scenario the run is
+    (0 when it starts, 1 when it ends)."""
     from tecctl.control.build import build_controller
     from tecctl.control.loop import run_closed_loop
     from tecctl.control.registry import (
@@ -61,17 +64,32 @@ def closed_loop_check(cl: ClosedLoopCheck, model_dir: str | Path, driver: Any,
         if getattr(driver, "params", None) is None:
             raise ConfigError(f"{name} needs the plant's parameters; {driver.name} has none")
         resources.oracle = driver.params
+    from tecctl.control.period import choose_driver_period
+
+    # the fastest period the driver's link carries (10 ms on the simulator), as `control`'s
+    # --period auto: the controller is built and run at it
+    choice = choose_driver_period(driver, None, driver.name)
+    resources.dt = choice.period_s
     ctrl = build_controller(name, resources)  # a need no one provided (gains): ConfigError, skipped
     scen = load_scenario(cl.scenario)
-    with driver:
-        res = run_closed_loop(driver, ctrl, scen)
+    def show(t: float, _tc: float, _u: float) -> None:
+        if progress is not None:
+            progress(min(max(t / scen.duration, 0.0), 1.0))
+
+    if progress is not None:
+        progress(0.0)
+    with choice.apply(driver):
+        res = run_closed_loop(driver, ctrl, scen, dt=choice.period_s, progress=show)
+    if progress is not None:
+        progress(1.0)
     keep = ("settling_s", "settling_2pct_s", "overshoot_mk", "ss_error_mk", "rmse_mk",
             "stability_mk")
     metrics: dict[str, Any] = {k: float(res.metrics[k]) for k in keep if k in res.metrics}
     on = "module" if not getattr(driver, "simulated", False) or driver.preset != "custom" \
         else "validated model"
     metrics.update(controller=name, scenario=cl.scenario, module=serial, run_on=on,
-                   driver=driver.name, scored_on=res.metrics.get("scored_on"))
+                   driver=driver.name, scored_on=res.metrics.get("scored_on"),
+                   period_s=choice.period_s)
     written = None
     if plot is not None:
         from tecctl.control.plots import plot_runs

@@ -18,6 +18,8 @@ from tecctl.commands.common import (
     InterfaceOpt,
     JsonOpt,
     ModuleOpt,
+    NoCheckOpt,
+    PolarityOpt,
     PortOpt,
     RealtimeOpt,
     TcMaxOpt,
@@ -29,8 +31,10 @@ from tecctl.commands.common import (
     make_limits,
     out_console,
     print_json,
+    step_bars,
 )
 from tecctl.errors import ConfigError
+from tecctl.station import StationFileOpt
 
 
 def accept(
@@ -66,9 +70,12 @@ def accept(
     current_limit: CurrentLimitOpt = 1.5,
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = TC_MAX_DEFAULT,
+    polarity: PolarityOpt = "normal",
+    no_check: NoCheckOpt = False,
     plot: Annotated[Path | None, typer.Option(help="Write the closed-loop run's plot (PNG).")
                     ] = None,
     json_out: JsonOpt = False,
+    station_file: StationFileOpt = None,
 ) -> None:
     """Accept or reject one module against an acceptance spec.
 
@@ -78,7 +85,8 @@ def accept(
     The physical checks (TEC resistance, Seebeck coefficient, sensor offset, sink and object
     responses) come from the sweep alone, whatever the fit identified; the fit checks from
     --model; the closed loop runs on --driver (the module itself), or else on the validated
-    grey-box model.
+    grey-box model. On a board the commissioning check (`tecctl check`: sensor, current
+    readback, polarity) runs first, as before every command that drives a module (exit 9).
     """
     with error_edge():
         from tecctl.acceptance import evaluate, load_spec, stored_fit_summary
@@ -110,21 +118,32 @@ def accept(
                               f"--driver {driver} is not used", highlight=False, markup=False)
         elif driver is not None:
             # on sim, by default the very module the log swept (its family, serial and defect)
-            target = build_driver(
-                cls, make_limits(current_limit, tc_min, tc_max),
-                preset=preset or sweep.meta.get("preset") or "paper", module=serial,
-                seed=seed, realtime=realtime, port=port, address=address, baud=baud,
-                interface=interface, channel=channel, timeout=timeout,
-                defect=defect if defect is not None else (
-                    sweep.meta.get("defect") if cls.simulated else None))
+            def make_target() -> Any:
+                return build_driver(
+                    cls, make_limits(current_limit, tc_min, tc_max),
+                    preset=preset or sweep.meta.get("preset") or "paper", module=serial,
+                    seed=seed, realtime=realtime, polarity=polarity, port=port,
+                    address=address, baud=baud, interface=interface, channel=channel,
+                    timeout=timeout, defect=defect if defect is not None else (
+                        sweep.meta.get("defect") if cls.simulated else None))
+
+            if not cls.simulated and not no_check:
+                # before the closed loop drives it: a reversed or dead board stops here (exit 9)
+                from tecctl.commands.check import check_board
+
+                with make_target() as board:
+                    check_board(board)
+            target = make_target()
         elif defect is not None or preset is not None:
             raise ConfigError("--preset and --defect pick the simulated module of --driver sim")
-        entry = evaluate(acceptance_spec, summary, model, serial, sweep.meta.get("preset"),
-                         plot, sweep=sweep, driver=target)
+        # the closed loop takes seconds (a minute on a board): its progress on a terminal
+        with step_bars(not json_out and err_console.is_terminal) as progress:
+            entry = evaluate(acceptance_spec, summary, model, serial, sweep.meta.get("preset"),
+                             plot, sweep=sweep, driver=target, progress=progress)
         code = VERDICT_EXIT.get(entry["verdict"], 1)
         if json_out:
             print_json({"log": str(log), "model": None if model is None else str(model),
-                        "driver": driver, "module": serial, "acceptance": entry})
+                        "driver": driver, "module": serial, "acceptance": entry}, command="accept")
         else:
             from tecctl.commands.fit import verdict_line
 
@@ -143,7 +162,7 @@ def checks_table(entry: dict[str, Any]) -> Any:
               box=box.SIMPLE_HEAD)
     t.add_column("check", no_wrap=True)
     t.add_column("value", justify="right", no_wrap=True)
-    t.add_column("limit")
+    t.add_column("limit", overflow="fold")
     t.add_column("status", no_wrap=True)
     t.add_column("why", min_width=16, overflow="fold")
     for c in entry["checks"]:

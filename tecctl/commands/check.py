@@ -31,6 +31,7 @@ from tecctl.commands.common import (
     out_console,
     print_json,
 )
+from tecctl.station import StationFileOpt
 
 
 def check(
@@ -49,6 +50,7 @@ def check(
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = TC_MAX_DEFAULT,
     json_out: JsonOpt = False,
+    station_file: StationFileOpt = None,
 ) -> None:
     """Commission a board: sensor reading rate, noise and plausibility (output off), current
     readback, and the module's polarity from a ±0.3 A pulse of at most 1 s, stopped as soon as
@@ -66,7 +68,7 @@ def check(
         with drv:
             res = commission(drv)
         if json_out:
-            print_json(res.to_dict())
+            print_json(res.to_dict(), command="check")
         else:
             out_console.print(result_table(res))
         if not res.ok:
@@ -79,7 +81,7 @@ def result_table(res: Any) -> Any:
     t = Table(title=f"tecctl check: {res.driver} (polarity {res.configured_polarity}) — "
                     f"{'PASS' if res.ok else 'FAIL'}")
     for col in ("check", "result", "value", "detail"):
-        t.add_column(col)
+        t.add_column(col, overflow="fold")  # folded, never cut with "…" at 80 columns
     for item in res.items:
         t.add_row(item.name, "ok" if item.ok else "FAIL", item.value, item.detail)
     t.caption = (f"{res.duration_s:.2f} s, cold side moved at most {1e3 * res.excursion_k:.0f} mK"
@@ -89,16 +91,9 @@ def result_table(res: Any) -> Any:
 
 def check_board(drv: Any, skip: bool = False) -> Any:
     """The commissioning check a command runs on an *open* board driver before it drives the
-    module (nothing on the simulator, or with ``--no-check``): one stderr line when it passes,
-    :class:`~tecctl.errors.CommissioningFailed` (exit 9, the fix in its line) when it does not."""
-    if skip or getattr(drv, "simulated", False):
-        return None
-    from tecctl.commission import commission
-    from tecctl.errors import CommissioningFailed
+    module (:func:`tecctl.api.check_board`), its line on stderr: nothing on the simulator or
+    with ``--no-check``; :class:`~tecctl.errors.CommissioningFailed` (exit 9, the fix in its
+    line) when it fails."""
+    from tecctl.api import check_board as check
 
-    res = commission(drv)
-    if not res.ok:
-        raise CommissioningFailed(f"check failed: {res.failure()}", res)
-    err_console.print(f"[dim]check: {res.summary()} ({res.duration_s:.1f} s, "
-                      f"{1e3 * res.excursion_k:.0f} mK)[/]", highlight=False)
-    return res
+    return check(drv, skip=skip, say=lambda line: err_console.print(line, highlight=False))

@@ -11,9 +11,8 @@ reason). A second signal while that cleanup runs is noted, not raised, so it can
 
 from __future__ import annotations
 
-import inspect
 import json
-import math
+import os
 import signal
 import sys
 import threading
@@ -26,10 +25,13 @@ import typer
 from rich.console import Console
 
 from tecctl.driver import DEFAULT_TC_MAX_C, DEFAULT_TC_MIN_C
+from tecctl.driver_setup import build_driver, driver_options, make_limits
 from tecctl.errors import ConfigError, TecctlError
 from tecctl.inputs import SEED_MAX, option_check
 from tecctl.jsonable import json_default
 from tecctl.plant.foreign import FAMILIES
+
+__all__ = ["build_driver", "driver_options", "make_limits"]  # the commands import them from here
 
 err_console = Console(stderr=True)
 out_console = Console()
@@ -54,6 +56,50 @@ def _serial_option(value: str | None) -> str | None:
 ModuleOpt = Annotated[str | None, typer.Option(
     "--module", "-m", help="Module serial number (A-Z a-z 0-9 . _ -, up to 64); on sim it seeds "
                            "a reproducible ±10 % spread.", callback=_serial_option)]
+def _serial_list_option(value: str | None) -> list[str] | None:
+    """``--module SN1,SN2,...``: one serial, or several (one module per address or port)."""
+    if value is None:
+        return None
+    serials = value.split(",")
+    for sn in serials:
+        _serial_option(sn)
+    if len(set(serials)) != len(serials):
+        err_console.print(f"[bold red]error:[/] --module {value}: a serial appears twice",
+                          highlight=False, soft_wrap=True)
+        raise typer.Exit(2)
+    return serials
+
+
+def parse_addresses(text: str, name: str = "--address") -> list[int]:
+    """``1`` or ``1,2,3`` (0..255 each, no repeats): the addresses of modules on one bus."""
+    out = []
+    for part in text.split(","):
+        try:
+            out.append(int(part.strip()))
+        except ValueError:
+            raise ConfigError(f"{name} {text!r}: addresses are integers 0..255, "
+                              "comma-separated") from None
+    bad = [a for a in out if not 0 <= a <= 255]
+    if bad:
+        raise ConfigError(f"{name}: must be within [0, 255], got {bad[0]}")
+    if len(set(out)) != len(out):
+        raise ConfigError(f"{name} {text}: an address appears twice")
+    return out
+
+
+def _address_list_option(value: str | None) -> list[int] | None:
+    return None if value is None else parse_addresses(value)
+
+
+ModuleListOpt = Annotated[str | None, typer.Option(
+    "--module", "-m", help="Module serial number (A-Z a-z 0-9 . _ -, up to 64); several, "
+                           "comma-separated, for several modules at once (one per address or "
+                           "port); on sim it seeds a reproducible ±10 % spread.",
+    callback=_serial_list_option)]
+AddressListOpt = Annotated[str | None, typer.Option(
+    "--address", help="Device address (MeCom, 0..255) or node id (CAN); several, "
+                      "comma-separated (1,2,3), for modules sharing one bus.",
+    callback=_address_list_option)]
 PortOpt = Annotated[str | None, typer.Option(
     help="Serial port or pyserial URL (/dev/ttyUSB0, socket://host:port, loop://).",
     envvar="TECCTL_PORT", callback=option_check("--port"))]
@@ -101,6 +147,14 @@ INTERRUPT_EXIT = 130  # 128 + SIGINT
 SIGNAL_EXITS = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}  # 128 + signal
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT), raised by :func:`stop_signals`: a subclass, not ``KeyboardInterrupt``
+    itself, because CPython marks the process to end by re-raising SIGINT (exit -2, not 130)
+    whenever a bare ``KeyboardInterrupt`` leaves code run by ``exec``/``eval`` of a string
+    (``dataclasses``, ``namedtuple`` and scipy's lazy imports all do that), even when an outer
+    frame catches it. It checks the exception's exact type, so a subclass is never marked."""
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM or SIGHUP, raised like Ctrl-C so every cleanup path for it runs."""
 
@@ -124,7 +178,7 @@ def stop_reason(exc: BaseException) -> str:
 
 @contextmanager
 def stop_signals() -> Iterator[None]:
-    """While inside: SIGINT raises :class:`KeyboardInterrupt`, SIGTERM / SIGHUP raise
+    """While inside: SIGINT raises :class:`Interrupted` (a ``KeyboardInterrupt``), SIGTERM / SIGHUP raise
     :class:`Terminated` — once; a later one (during the cleanup the first started) is only
     reported. Previous handlers come back on exit, unless a signal fired: then the three stay
     ignored, so nothing after the cleanup can change how the process ends. Outside the main
@@ -141,7 +195,7 @@ def stop_signals() -> Iterator[None]:
             return
         fired.append(signum)
         if signum == signal.SIGINT:
-            raise KeyboardInterrupt
+            raise Interrupted
         raise Terminated(signum)
 
     saved = {sig: signal.signal(sig, handler) for sig in SIGNAL_EXITS}
@@ -178,62 +232,45 @@ def error_edge() -> Iterator[None]:
         raise typer.Exit(INTERRUPT_EXIT) from None
 
 
-def driver_options(cls: type[Any], given: dict[str, Any]) -> dict[str, Any]:
-    """Keep the options the user set; refuse ones this driver does not take."""
-    accepted = set(inspect.signature(cls.__init__).parameters)
-    out: dict[str, Any] = {}
-    for key, value in given.items():
-        if value is None:
-            continue
-        if key not in accepted:
-            raise ConfigError(f"driver {cls.name!r} does not take --{key.replace('_', '-')}")
-        out[key] = value
-    return out
+@contextmanager
+def step_bars(show: bool) -> Iterator[Callable[..., None] | None]:
+    """A library call's ``progress(step, fraction)`` as transient rich rows on stderr, one per
+    step (a new step completes the ones before: they run one after the other); an optional
+    third argument relabels the step's row (e.g. with the best cost so far). ``show``: the
+    caller's ``not json_out and err_console.is_terminal``; off, it yields None (nothing drawn,
+    nothing for the library to call)."""
+    if not show:
+        yield None
+        return
+    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+                  console=err_console, transient=True) as bar:
+        rows: dict[str, TaskID] = {}
+
+        def step(name: str, fraction: float, label: str | None = None) -> None:
+            if name not in rows:
+                for earlier in rows.values():
+                    bar.update(earlier, completed=1.0)
+                rows[name] = bar.add_task(name, total=1.0)
+            bar.update(rows[name], completed=fraction, description=label or name)
+
+        yield step
 
 
-def make_limits(current_limit: float, tc_min: float, tc_max: float) -> Any:
-    """The safety limits from ``--current-limit/--tc-min/--tc-max``; bad values are a ConfigError."""
-    from tecctl.driver import Limits
+def print_json(data: dict[str, Any], command: str) -> None:
+    """Print ``data`` as the versioned ``--json`` object of ``command``:
+    :func:`tecctl.outputs.envelope` around it, every float rounded (:mod:`tecctl.outputs`);
+    ``TECCTL_STRICT_JSON=1`` checks it against its schema first."""
+    from tecctl.outputs import envelope, rounded
 
-    if not all(math.isfinite(v) for v in (current_limit, tc_min, tc_max)):
-        raise ConfigError(f"invalid safety limits: --current-limit {current_limit:g}, --tc-min "
-                          f"{tc_min:g} and --tc-max {tc_max:g} must be finite numbers")
-    try:
-        return Limits(current_a=current_limit, tc_min_c=tc_min, tc_max_c=tc_max)
-    except ValueError as exc:
-        raise ConfigError(f"invalid safety limits: {exc}") from None
+    plain = json.loads(json.dumps(data, default=json_default))
+    obj = rounded(envelope(command, plain))  # rounded also makes NaN / inf null
+    if os.environ.get("TECCTL_STRICT_JSON") == "1":
+        from tecctl.outputs import check
 
-
-def build_driver(cls: type[Any], limits: Any, *, preset: str | None, module: str | None,
-                 seed: int | None, realtime: bool, polarity: str = "normal", **link: Any) -> Any:
-    """The (not yet open) driver of ``--driver``: the simulator's options only when it is the
-    simulator, and whichever link options (port, address, baud, interface, channel, timeout)
-    the user set; ``--polarity`` when it is not the default (a driver that cannot flip its
-    sign refuses it)."""
-    from tecctl.driver import POLARITIES
-
-    if polarity not in POLARITIES:
-        raise ConfigError(f"--polarity {polarity!r}: choose one of {', '.join(POLARITIES)}")
-    sim = ({"preset": preset, "module": module, "seed": seed, "realtime": realtime}
-           if cls.simulated else {})
-    wiring = {"polarity": polarity} if polarity != "normal" else {}
-    return cls(limits=limits, **driver_options(cls, {**sim, **link, **wiring}))
-
-
-def _strict(o: Any) -> Any:
-    """NaN and infinities become null: strict JSON has no literal for them (n/a metrics)."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _strict(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_strict(v) for v in o]
-    return o
-
-
-def print_json(data: Any) -> None:
-    text = json.dumps(_strict(json.loads(json.dumps(data, default=json_default))), indent=2,
-                      allow_nan=False)
+        check(obj)  # a mismatch is a bug here: its traceback is wanted
+    text = json.dumps(obj, indent=2, allow_nan=False)
     sys.stdout.write(text + "\n")
     sys.stdout.flush()
 

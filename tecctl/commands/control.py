@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from tecctl.commands.common import (
     SEED,
@@ -30,22 +32,14 @@ from tecctl.commands.common import (
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
-    build_driver,
     err_console,
     error_edge,
-    make_limits,
     out_console,
     print_json,
-    stop_reason,
 )
-from tecctl.commands.control_setup import (
-    check_model_needs,
-    controller_resources,
-    estimator_json,
-    metrics_table,
-)
-from tecctl.errors import ConfigError, LimitTrip, TecctlError
+from tecctl.commands.control_setup import metrics_table
 from tecctl.inputs import MAX_DURATION_S, option_check
+from tecctl.station import StationFileOpt
 
 
 def control(
@@ -53,16 +47,19 @@ def control(
                                             help="auto (default: mpc when --model holds a "
                                                  "validated identified model, else autotuned-pid "
                                                  "with --gains, else the paper's pid; says which), "
-                                                 "mpc, pid, is-pid, "
-                                                 "<surrogate>+pid (pinn, nn, physfeat, arxk, arx, "
-                                                 "ridge), ukf+ff+pid, ekf+ff+pid, autotuned-pid "
-                                                 "or mpc-oracle (sim).")] = "auto",
+                                                 "mpc, pid, is-pid, arxk+pid (PID with the "
+                                                 "fit's default arxk surrogate; also pinn+pid, "
+                                                 "nn+pid, physfeat+pid, arx+pid, ridge+pid), "
+                                                 "ukf+ff+pid, ekf+ff+pid, autotuned-pid or "
+                                                 "mpc-oracle (sim).")] = "auto",
     scenario: Annotated[str, typer.Option("--scenario", "-s",
                                           help="step, tracking, disturbance, … or a TOML path.")
                         ] = "step",
     model: Annotated[Path | None, typer.Option(
         help="Model directory from `tecctl fit` (a PINN/NN artifact, or a directory holding "
-             "pinn/ and nn/ from `fit --model both`).")] = None,
+             "pinn/ and nn/ from `fit --model both`); default with --module: that module's "
+             "current accepted model in the calibration record. A model fitted on another "
+             "module is refused (--force-model).")] = None,
     compare: Annotated[str | None, typer.Option(
         help="Comma-separated controllers run on the same plant, side by side.")] = None,
     estimator: Annotated[str | None, typer.Option(
@@ -110,192 +107,122 @@ def control(
     station: StationOpt = None,
     lot: LotOpt = None,
     json_out: JsonOpt = False,
+    station_file: StationFileOpt = None,
     gains: Annotated[Path | None, typer.Option(
         help="autotuned-pid: gains file from `tecctl tune` (without it the module is tuned and "
              "checked first, on the same driver and options as the run).")] = None,
     no_supervisor: Annotated[bool, typer.Option(
         "--no-supervisor", help="Run the controller raw, without the online supervisor that "
                                 "switches to a safe PID when the loop goes wrong.")] = False,
+    adapt: Annotated[bool, typer.Option(
+        "--adapt", help="Adapt the controller's closed-form surrogate (arxk/arx hybrids) online "
+                        "from the loop's data (gated, validated, rolled back when worse; every "
+                        "accepted update a model version in the record). Other controllers: "
+                        "the drift monitor only. The drift monitor runs with or without it "
+                        "whenever the module's fitted model is known.")] = False,
+    aging: Annotated[str | None, typer.Option(
+        help="sim: the module ages by this profile (contact-creep, electrical, laser-wear, "
+             "combined).")] = None,
+    hours: Annotated[float | None, typer.Option(
+        callback=option_check("--hours", ge=0, le=1e6),
+        help="sim: the module's operating hours at the start (aged to them).")] = None,
     overshoot_mk: Annotated[float | None, typer.Option(
         callback=option_check("--overshoot-mk", gt=5, le=1e6, why="must be > 5 (the MPC keeps 5 mK for model error)"),
         help="mpc: constrain the predicted overshoot of a setpoint step to this many mK "
              "(minus a 5 mK model-error margin); default unconstrained.")] = None,
+    force_model: Annotated[bool, typer.Option(
+        "--force-model", help="Run --model even when it was fitted on another module than "
+                              "--module.")] = False,
+    period: Annotated[str, typer.Option(
+        "--period", callback=option_check("--period"),
+        help="Control period: auto (default: 10 ms on the simulator; on a board the fastest "
+             "period its link sustains, said on stderr) or seconds. A period the link cannot "
+             "carry is refused.")] = "auto",
 ) -> None:
-    """Run a controller in closed loop at 100 Hz against the simulator or a board, and measure it.
+    """Run a controller in closed loop (100 Hz on the simulator; on a board at the fastest period
+    its link carries) against the simulator or a board, and measure it.
 
     Metrics (see README): steady-state error, settling time (±10 mK and 2 % bands), RMSE,
     stability (peak-to-peak), overshoot, peak disturbance deviation and recovery time.
     """
-    from tecctl.control.build import build_controller
-    from tecctl.control.plantcontrols import require_plant_controls
-    from tecctl.control.scenarios import load_scenario
-    from tecctl.driver import get_driver_class
+    from tecctl import api
 
     with error_edge():
         names = [c.strip() for c in compare.split(",")] if compare else [controller]
-        scen = load_scenario(scenario)
-        limits = make_limits(current_limit, tc_min, tc_max)
-        cls = get_driver_class(driver)
-        from tecctl.db import artifact_sha256, open_db, try_record
-
-        record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
-
-        def make_driver() -> Any:
-            return build_driver(cls, limits, preset=preset, module=module, seed=seed,
-                                realtime=realtime, polarity=polarity, port=port, address=address, baud=baud,
-                                interface=interface, channel=channel, timeout=timeout)
-
-        require_plant_controls(scen, make_driver())  # before anything runs or is tuned
-        if overshoot_mk is not None and not overshoot_mk > 5.0:
-            raise ConfigError("--overshoot-mk must be > 5 (the MPC keeps 5 mK for model error)")
-        # what --model must provide is known before the board is touched: a missing option is
-        # a usage error (exit 2), not a commissioning run first
-        check_model_needs(names, model, estimator)
-        if not cls.simulated and not no_check:  # before anything (a tune included) drives it
-            from tecctl.commands.check import check_board
-
-            with make_driver() as board:
-                check_board(board)
-
-        def resources_for(row: list[str]) -> Any:
-            res = controller_resources(row, model, estimator, meas_noise_mk, q_dist, q_boost,
-                                       gains, cls.simulated, preset, module, make_driver)
-            res.overshoot_mk = overshoot_mk
-            return res
-
-        compared = len(names) > 1
-        # one row that cannot run (a refused model, a trip) must not cost the others theirs
-        resources = None if compared else resources_for(names)
-        results: dict[str, Any] = {}
-        failed: dict[str, dict[str, Any]] = {}
-        chosen: dict[str, Any] = {}
-        for name in names:
-            try:
-                row_res = resources_for([name]) if compared else resources
-                resources = row_res
-                label, res = _run_row(name, row_res, build_controller, make_driver, scen,
-                                      log, len(names), module, driver, preset, cls, limits,
-                                      force, preroll, chosen, not no_supervisor)
-            except TecctlError as exc:
-                if not compared:
-                    raise
-                failed[name] = {"status": "failed", "reason": f"{type(exc).__name__}: {exc}",
-                                "exit_code": exc.exit_code}
-                err_console.print(f"[yellow]warning: {name}: {exc}[/]", highlight=False)
-                continue
-            results[label] = res
-        rows: dict[str, dict[str, Any]] = {
-            n: {"status": "ok", **r.metrics, **r.timing(),
-                **({"supervisor_events": r.supervisor_events} if not no_supervisor else {})}
-            for n, r in results.items()}
-        rows.update(failed)
-        _record_and_report(rows, results, record, try_record, artifact_sha256, model, module,
-                           station, lot, scen, driver, log, plot, json_out, resources, chosen,
-                           f"{scen.name} on {driver} {module or preset}")
-        if failed:
-            raise typer.Exit(max(int(f["exit_code"]) for f in failed.values()))
+        spec = api.driver(driver, module=module, preset=preset, realtime=realtime,
+                          polarity=polarity, current_limit=current_limit, tc_min=tc_min,
+                          tc_max=tc_max, port=port, address=address, baud=baud,
+                          interface=interface, channel=channel, timeout=timeout)
+        with _row_bars(tune_rows=not json_out and err_console.is_terminal) as (progress, tuning):
+            run = api.control(spec, controller, scenario, compare=names if compare else None,
+                              model=model, force_model=force_model, estimator=estimator,
+                              meas_noise_mk=meas_noise_mk, q_dist=q_dist, q_boost=q_boost,
+                              gains=gains, supervisor=not no_supervisor,
+                              overshoot_mk=overshoot_mk, period=period, preroll=preroll,
+                              seed=seed, log=log, force=force, plot=plot, check=not no_check,
+                              adapt=adapt, aging=aging, hours=hours, station=station, lot=lot,
+                              record=db if db is not None else api.DEFAULT_RECORD,
+                              progress=progress, tune_progress=tuning, say=_say)
+        _report(run, json_out)
+        if run.exit_code:
+            raise typer.Exit(run.exit_code)
 
 
-def _run_row(name: str, resources: Any, build_controller: Any, make_driver: Any, scen: Any,
-             log: Path | None, n_rows: int, module: str | None, driver: str, preset: str,
-             cls: Any, limits: Any, force: bool, preroll: float, chosen: dict[str, Any],
-             supervise: bool) -> tuple[str, Any]:
-    """Build ``name`` and run it once on a fresh driver; returns (label, LoopResult)."""
-    from tecctl.control.build import choose_auto
-    from tecctl.control.loop import CONTROL_COLUMNS, run_closed_loop
-    from tecctl.control.registry import AUTO
-    from tecctl.log.writer import LogWriter
+def _say(line: str) -> None:
+    err_console.print(line, highlight=False)
 
-    if name == AUTO:
-        used, why = choose_auto(resources)
-        chosen[AUTO] = {"controller_used": used, "fallback_reason": why}
-        if why is not None:
-            err_console.print(f"[yellow]auto: running {used}, not mpc: {why}[/]", highlight=False)
-    ctrl = build_controller(name, resources)
-    label = ctrl.name  # with --estimator: NAME+ukf
-    if supervise:
-        from tecctl.control.base import Gains
-        from tecctl.control.supervisor import Supervisor
 
-        tuned = resources.tuning
-        safe = None if tuned is None else Gains(tuned.kp, tuned.ki, tuned.kd, tuned.limit_a)
-        ctrl = Supervisor(ctrl, safe, safe_name="pid" if tuned is None else "autotuned-pid",
-                          disturbance_windows=tuple((d.start, d.start + d.duration)
-                                                    for d in scen.disturbances))
-    drv = make_driver()
-    writer = None
-    if log is not None:
-        path = log / label.replace("+", "_") if n_rows > 1 else log
-        writer = LogWriter(path, {
-            "kind": "control", "module": module, "driver": driver, "controller": label,
-            "preset": preset if cls.simulated else None, "scenario": scen.to_dict(),
-            "sample_period_s": 0.01, "limits": limits.__dict__,
-        }, with_truth=cls.simulated, force=force, extra_columns=CONTROL_COLUMNS)
-    complete, reason = False, "interrupted"
+RowFn = Callable[[str, float, float, float, float], None]
+PhaseFn = Callable[[str, float], None]
+
+
+@contextmanager
+def _row_bars(tune_rows: bool) -> Iterator[tuple[RowFn, PhaseFn | None]]:
+    """One transient progress row on stderr per controller run, from its first cycle; with
+    ``tune_rows`` (a terminal, no --json) also one per phase of a tune before a run (the relay
+    test, each closed-loop check, the gain search: a minute or more). One rich display serves
+    both: a --compare row may tune while an earlier row's bar is still up."""
+    bar = Progress(TextColumn("[bold]{task.fields[label]}[/] {task.description}"), BarColumn(),
+                   TimeElapsedColumn(), console=err_console, transient=True)
+    rows: dict[str, TaskID] = {}
+    phases: dict[str, TaskID] = {}
+    started = [False]
+
+    def start() -> None:
+        if not started[0]:
+            bar.start()
+            started[0] = True
+
+    def show(label: str, t: float, duration: float, tc: float, u: float) -> None:
+        start()
+        if label not in rows:
+            for done in phases.values():  # the tune is over once a run starts
+                bar.remove_task(done)
+            phases.clear()
+            rows[label] = bar.add_task("", total=duration, label=label)
+        bar.update(rows[label], completed=t, description=f"t={t:6.1f}s Tc={tc:7.3f}°C "
+                                                         f"I={u:+.3f}A")
+
+    def phase(name: str, fraction: float) -> None:
+        start()
+        if name not in phases:
+            for done in phases.values():  # the phases run one after the other
+                bar.update(done, completed=1.0)
+            phases[name] = bar.add_task(name, total=1.0, label="tune")
+        bar.update(phases[name], completed=fraction)
+
     try:
-        with drv, Progress(TextColumn(f"[bold]{label}[/] {{task.description}}"), BarColumn(),
-                           TimeElapsedColumn(), console=err_console,
-                           transient=True) as bar:
-            task = bar.add_task("", total=scen.duration)
-
-            def show(t: float, tc: float, u: float, task: Any = task) -> None:
-                bar.update(task, completed=t,
-                           description=f"t={t:6.1f}s Tc={tc:7.3f}°C I={u:+.3f}A")
-
-            if writer is not None:
-                writer.meta["device"] = drv.describe()
-                if name == AUTO:
-                    writer.meta.update(chosen[AUTO])
-            res = run_closed_loop(drv, ctrl, scen, writer=writer, progress=show,
-                                  preroll_s=0.0 if cls.simulated else preroll)
-        complete, reason = True, "completed"
-    except LimitTrip as exc:
-        reason = f"limit trip: {exc}"
-        raise
-    except TecctlError as exc:
-        reason = f"{type(exc).__name__}: {exc}"
-        raise
-    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (tecctl.commands.common)
-        reason = stop_reason(exc)
-        raise
-    except Exception as exc:  # a bug: keeps its traceback, but the log says what ended it
-        reason = f"unexpected {type(exc).__name__}: {exc}"
-        raise
+        yield show, phase if tune_rows else None
     finally:
-        events = list(getattr(ctrl, "events", []))
-        for ev in events:
-            err_console.print(f"[yellow]warning: supervisor: {label} -> {ev['to']} at "
-                              f"t={ev['t_s']:.2f} s: {ev['reason']}[/]", highlight=False)
-        if writer is not None:
-            if supervise:
-                writer.meta["supervisor_events"] = events
-            writer.close(complete, reason)
-            if not complete:
-                err_console.print(f"[yellow]{writer.n_samples} samples kept in "
-                                  f"{writer.path} (marked incomplete)[/]")
-    return label, res
+        if started[0]:  # a bar never started is not stopped (that prints a blank line off a tty)
+            bar.stop()
 
 
-def _record_and_report(rows: dict[str, dict[str, Any]], results: dict[str, Any], record: Any,
-                       try_record: Any, artifact_sha256: Any, model: Path | None,
-                       module: str | None, station: str | None, lot: str | None, scen: Any,
-                       driver: str, log: Path | None, plot: Path | None, json_out: bool,
-                       resources: Any, chosen: dict[str, Any], plot_title: str) -> None:
-    """The calibration record, the plot and the table or ``--json`` of a run."""
-    _, why = try_record(record, "control", serial=module, station=station, lot=lot,
-                        model_path=model, model_sha256=artifact_sha256(model) if model else None,
-                        metrics=rows, details={"scenario": scen.name, "driver": driver,
-                                               "controllers": list(rows), "log": str(log)})
-    if why is not None:
-        err_console.print(f"[yellow]warning: run not recorded in the calibration record: {why}[/]")
-    if plot is not None and results:
-        from tecctl.control.plots import plot_runs
-
-        plot_runs(results, plot_title, plot)
+def _report(run: Any, json_out: bool) -> None:
+    """The table or ``--json`` of a run (:class:`tecctl.api.ControlSummary`)."""
+    rows, results, scen = run.rows, run.results, run.scenario
     if json_out:
-        print_json({"scenario": scen.name, "driver": driver, "module": module,
-                    "controllers": rows, **chosen.get("auto", {}),
-                    **(estimator_json(resources) if resources is not None else {})})
+        print_json(run.to_dict(), command="control")
     else:
         out_console.print(metrics_table(f"{scen.name} — {scen.description}", rows))
         if not results:

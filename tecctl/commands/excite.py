@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, cast
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -11,7 +11,6 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from tecctl.commands.common import (
     SEED,
     TC_MAX_DEFAULT,
-    AddressOpt,
     BaudOpt,
     ChannelOpt,
     CurrentLimitOpt,
@@ -20,35 +19,34 @@ from tecctl.commands.common import (
     InterfaceOpt,
     JsonOpt,
     LotOpt,
-    ModuleOpt,
+    ModuleListOpt,
     NoCheckOpt,
     PolarityOpt,
-    PortOpt,
     PresetOpt,
     RealtimeOpt,
     StationOpt,
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
-    build_driver,
     err_console,
     error_edge,
-    make_limits,
     out_console,
+    parse_addresses,
     print_json,
-    stop_reason,
 )
-from tecctl.errors import DatabaseError, LimitTrip, TecctlError
+from tecctl.errors import ConfigError
 from tecctl.inputs import option_check
+from tecctl.station import StationFileOpt
 
 
 def excite(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Log directory to write.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Log directory to write.")
+                   ] = None,
     profile: Annotated[str, typer.Option("--profile", "-p",
                                          help="Profile name (see `tecctl profiles`) or TOML path.")
                        ] = "calibration",
     driver: DriverOpt = "sim",
-    module: ModuleOpt = None,
+    module: ModuleListOpt = None,
     preset: PresetOpt = "paper",
     defect: Annotated[str | None, typer.Option(
         help="Simulator only: a deliberately broken module (weak-sink, sensor-offset, high-r, "
@@ -58,8 +56,14 @@ def excite(
     seed: Annotated[int | None, typer.Option(callback=SEED,
         help="Override the profile's seed.")] = None,
     realtime: RealtimeOpt = False,
-    port: PortOpt = None,
-    address: AddressOpt = None,
+    port: Annotated[list[str] | None, typer.Option(
+        "--port", envvar="TECCTL_PORT", callback=option_check("--port"),
+        help="Serial port or pyserial URL (/dev/ttyUSB0, socket://host:port, loop://); "
+             "repeat it for several buses, one sweep of several modules.")] = None,
+    address: Annotated[list[str] | None, typer.Option(
+        "--address", help="Device address (MeCom, 0..255) or node id (CAN); several, "
+                          "comma-separated (1,2,3), for modules on one bus: the i-th --address "
+                          "is the i-th --port's (one for every port).")] = None,
     baud: BaudOpt = None,
     interface: InterfaceOpt = None,
     channel: ChannelOpt = None,
@@ -70,104 +74,165 @@ def excite(
     tc_min: TcMinOpt = -5.0,
     tc_max: TcMaxOpt = TC_MAX_DEFAULT,
     force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
+    resume: Annotated[Path | None, typer.Option(
+        "--resume", help="Continue the interrupted sweep in this log directory: its whole runs "
+                         "stay, the run it stopped in restarts from its start. The profile, "
+                         "driver, module and limits must be the original sweep's.")] = None,
     db: DbOpt = None,
     station: StationOpt = None,
     lot: LotOpt = None,
     json_out: JsonOpt = False,
+    station_file: StationFileOpt = None,
 ) -> None:
     """Drive an excitation profile through a driver and log every sample.
 
     The log (meta.json + samples.csv) is written as samples arrive; an interrupted sweep keeps what
-    it took and is marked incomplete.
+    it took and is marked incomplete (``--resume DIR`` continues it). A sweep that never took a
+    sample (the port did not open, the board failed its check) leaves nothing at ``--out``. A
+    designed profile (``line``) first runs a short probe on the driver and designs the sweep for
+    this module from it; the log's meta.json records both.
+
+    Several modules at once (a station): ``--module SN1,SN2,SN3`` with their addresses on one
+    bus (``--port P --address 1,2,3``) or several buses (``--port`` repeated); each module's log
+    goes to ``OUT/<module>`` with its own record entry. Modules on one port take turns within
+    the sample period (refused when their link time does not fit it); a module that fails stops
+    alone, output off, and the exit is its error's.
     """
-    from tecctl.driver import get_driver_class
-    from tecctl.log.writer import LogWriter
-    from tecctl.profiles import load_profile
-    from tecctl.sweep import SENSOR_COLUMNS, run_sweep
+    from tecctl import api
 
     with error_edge():
         if duration is not None and duration <= 0:
             raise typer.BadParameter("--duration must be positive")
-        limits = make_limits(current_limit, tc_min, tc_max)
-        prof = load_profile(profile, seed=seed, duration=duration, max_current=current_limit)
-        cls = get_driver_class(driver)
-        drv = build_driver(cls, limits, preset=preset, module=module, seed=prof.seed,
-                           realtime=realtime, defect=defect, polarity=polarity, port=port,
-                           address=address, baud=baud,
-                           interface=interface, channel=channel, timeout=timeout)
-        from tecctl.db import open_db, sweep_sha256, try_record
+        # --module's callback made a list of it
+        targets = station_targets(port, address, cast("list[str] | None", module))
+        options: dict[str, Any] = dict(
+            preset=preset, realtime=realtime, polarity=polarity, current_limit=current_limit,
+            tc_min=tc_min, tc_max=tc_max, defect=defect, baud=baud, interface=interface,
+            channel=channel, timeout=timeout)
+        if len(targets) > 1:
+            if resume is not None:
+                raise ConfigError("--resume continues one module's sweep: give its --module "
+                                  "alone")
+            specs = [api.driver(driver, module=sn, port=p, address=a, **options)
+                     for p, a, sn in targets]
+            _excite_station(specs, profile, out, seed=seed, duration=duration, force=force,
+                            check=not no_check, station=station, lot=lot, db=db,
+                            json_out=json_out)
+            return
+        (one_port, one_address, one_module), = targets
+        spec = api.driver(driver, module=one_module, port=one_port, address=one_address,
+                          **options)
+        # started by the first sample, so errors before the sweep runs are stderr's first line
+        bar = Progress(TextColumn("[bold]excite[/] {task.description}"), BarColumn(),
+                       TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                       TimeRemainingColumn(), console=err_console, transient=json_out,
+                       disable=not err_console.is_terminal and json_out)
+        task = bar.add_task("", total=None)  # the total is the profile's, known inside
+        totals: list[int] = []
 
-        record = open_db(db)  # fail fast on an unreadable or newer-schema calibration record
-        meta = {
-            "kind": "sweep", "module": module, "driver": driver, "preset": preset if cls.simulated else None,
-            "defect": defect,
-            "profile": prof.name, "profile_source": prof.source, "profile_seed": prof.seed,
-            "sample_period_s": prof.sample_period, "limits": limits.__dict__,
-        }
-        writer = LogWriter(out, meta, with_truth=cls.simulated, force=force,
-                           extra_columns=list(SENSOR_COLUMNS))
-        n_total = sum(len(r.current) for r in prof.runs)
-        complete, reason = False, "interrupted"
+        def show(n: int, total: int, s: Any, i: float) -> None:
+            if not totals:
+                bar.start()
+            totals[:] = [total]
+            bar.update(task, completed=n, total=total,
+                       description=f"t={s.t:8.1f}s Tc={s.tc:7.3f}°C I={i:+.3f}A")
+
         try:
-            with drv:
-                writer.meta["device"] = drv.describe()
-                from tecctl.commands.check import check_board
-
-                checked = check_board(drv, skip=no_check)
-                if checked is not None:
-                    writer.meta["check"] = checked.to_dict()
-                with Progress(TextColumn("[bold]excite[/] {task.description}"), BarColumn(),
-                              TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                              TimeRemainingColumn(), console=err_console, transient=json_out,
-                              disable=not err_console.is_terminal and json_out) as bar:
-                    task = bar.add_task("", total=n_total)
-
-                    def show(n: int, s: object, i: float) -> None:
-                        bar.update(task, completed=n,
-                                   description=f"t={s.t:8.1f}s Tc={s.tc:7.3f}°C I={i:+.3f}A")  # type: ignore[attr-defined]
-
-                    res = run_sweep(drv, prof, writer, progress=show)
-                    bar.update(task, completed=n_total)
-            complete, reason = True, "completed"
-        except LimitTrip as exc:
-            reason = f"limit trip: {exc}"
-            raise
-        except TecctlError as exc:
-            reason = f"{type(exc).__name__}: {exc}"
-            raise
-        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP (common.stop_signals)
-            reason = stop_reason(exc)
-            raise
-        except Exception as exc:
-            reason = f"unexpected {type(exc).__name__}: {exc}"
-            raise
+            res = api.sweep(spec, profile, out, seed=seed, duration=duration, force=force,
+                            resume=resume, check=not no_check, station=station, lot=lot,
+                            record=db if db is not None else api.DEFAULT_RECORD,
+                            progress=show, say=_say)
+            if totals:
+                bar.update(task, completed=totals[0])
         finally:
-            writer.close(complete, reason, extra={"clamped_commands": drv.clamped_commands})
-            kept = writer.path  # OUT, or beside it when an incomplete run did not replace it
-            _, why = try_record(record, "excite", serial=module, station=station, lot=lot,
-                                status="ok" if complete else "failed",
-                                error=None if complete else reason, log_path=kept,
-                                log_sha256=sweep_sha256(kept),
-                                metrics={"samples": writer.n_samples},
-                                details={"driver": driver, "profile": prof.name,
-                                         "profile_seed": prof.seed, "preset": meta["preset"]})
-            if record is not None:
-                record.close()
-            if not complete:
-                if why is not None:  # the run's own error is the one line; this one is extra
-                    err_console.print(f"[yellow]warning: sweep not recorded in the calibration "
-                                      f"record: {why}[/]")
-                left = "" if kept == out else f"; {out} left as it was"
-                err_console.print(f"[yellow]{writer.n_samples} samples kept in {kept} "
-                                  f"(marked incomplete){left}[/]")
-        if why is not None:  # a sweep the record does not know is a lost record: fail
-            raise DatabaseError(f"sweep written to {out} but not recorded in the calibration "
-                                f"record: {why}")
-        summary = {"path": str(out), "samples": res.samples, "runs": res.runs,
-                   "duration_s": round(res.duration_s, 3), "driver": driver, "module": module,
-                   "profile": prof.name, "complete": True}
+            if totals:  # a bar never started is not stopped (that prints a blank line off a tty)
+                bar.stop()
         if json_out:
-            print_json(summary)
+            print_json(res.to_dict(), command="excite")
         else:
+            kept_runs = (f" after the log's {res.resumed_after_runs} whole runs"
+                         if res.resumed_after_runs is not None else "")
+            probed = f" after a {res.probe_s:.0f} s probe" if res.probe_s else ""
             out_console.print(f"wrote {res.samples} samples in {res.runs} runs "
-                              f"({res.duration_s:.0f} s) to {out}")
+                              f"({res.duration_s:.0f} s{probed}) to {res.path}{kept_runs}")
+
+
+def _say(line: str) -> None:
+    err_console.print(line, highlight=False)
+
+
+def station_targets(ports: list[str] | None, addresses: list[str] | None,
+                    modules: list[str] | None) -> list[tuple[str | None, int | None, str | None]]:
+    """(port, address, module) of every module the options name. One --port (or none) with at
+    most one address and one module: the single sweep. Several modules: on one port at the
+    addresses given, or on several ports (the i-th --address list the i-th port's, or one list
+    for every port; no --address: one module a port); without a port (the simulator) one
+    module each. The modules are named in that order, port by port."""
+    port_list: list[str | None] = list(ports) if ports else [None]
+    addr_lists = [parse_addresses(a) for a in addresses] if addresses else None
+    if addr_lists is None:
+        pairs: list[tuple[str | None, int | None]] = [(p, None) for p in port_list]
+        if ports is None and modules is not None:  # no link to share: one module each
+            pairs = [(None, None)] * len(modules)
+    elif len(addr_lists) == 1:
+        pairs = [(p, a) for p in port_list for a in addr_lists[0]]
+    elif len(addr_lists) == len(port_list):
+        pairs = [(p, a) for p, lst in zip(port_list, addr_lists, strict=True) for a in lst]
+    else:
+        raise ConfigError(f"{len(addr_lists)} --address lists for {len(port_list)} --port: "
+                          "give one list for every port, or one per port")
+    if len(pairs) == 1 and (modules is None or len(modules) == 1):
+        return [(*pairs[0], modules[0] if modules else None)]
+    if modules is None or len(modules) != len(pairs):
+        raise ConfigError(f"{len(pairs)} modules on the ports and addresses given, "
+                          f"{len(modules or [])} serials in --module: a sweep of several "
+                          "modules names each one (--module SN1,SN2,...)")
+    return [(p, a, sn) for (p, a), sn in zip(pairs, modules, strict=True)]
+
+
+def _excite_station(specs: list[Any], profile: str, out: Path | None, *, seed: int | None,
+                    duration: float | None, force: bool, check: bool, station: str | None,
+                    lot: str | None, db: str | None, json_out: bool) -> None:
+    """Several modules at once (:func:`tecctl.station_sweep.sweep_station`): one line per module
+    (or the ``excite station`` --json), then the first failure's error, if any."""
+    from tecctl import api
+    from tecctl.station_sweep import ModulesFailed, StationSummary, sweep_station
+
+    if out is None:
+        raise ConfigError("give --out DIR: each module's log goes to DIR/<module>")
+    done: dict[str, int] = {}
+    totals: dict[str, int] = {}
+    bar = Progress(TextColumn("[bold]excite[/] {task.description}"), BarColumn(),
+                   TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                   TimeRemainingColumn(), console=err_console, transient=json_out,
+                   disable=not err_console.is_terminal and json_out)
+    task = bar.add_task(f"{len(specs)} modules", total=None)
+
+    def show(serial: str, n: int, total: int, s: Any, i: float) -> None:
+        if not done:
+            bar.start()
+        done[serial], totals[serial] = n, total
+        bar.update(task, completed=sum(done.values()), total=sum(totals.values()))
+
+    failure: ModulesFailed | None = None
+    try:
+        res: StationSummary = sweep_station(
+            specs, profile, out, seed=seed, duration=duration, force=force, check=check,
+            station=station, lot=lot, record=db if db is not None else api.DEFAULT_RECORD,
+            progress=show, say=_say)
+    except ModulesFailed as exc:
+        failure, res = exc, exc.summary
+    finally:
+        if done:
+            bar.stop()
+    if json_out:
+        print_json(res.to_dict(), command="excite station")
+    else:
+        for m in res.modules:
+            state = "complete" if m.complete else f"[red]failed[/] ({m.reason})"
+            out_console.print(f"{m.serial} on {m.bus}: {m.samples} samples "
+                              f"({m.duration_s:.0f} s{f' after a {m.probe_s:.0f} s probe' if m.probe_s else ''}, "
+                              f"{m.writer.late_samples if m.writer else 0} late) to "
+                              f"{m.log}: {state}", highlight=False)
+    if failure is not None:
+        raise failure

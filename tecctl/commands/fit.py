@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -30,7 +29,7 @@ from tecctl.commands.common import (
     out_console,
     print_json,
 )
-from tecctl.fitting import MODEL_CHOICES, FitOptions
+from tecctl.fitting import MODEL_CHOICES
 from tecctl.inputs import option_check
 
 if TYPE_CHECKING:
@@ -45,8 +44,9 @@ def fit(
              "each into OUT/<serial>.", metavar="LOG...")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Model directory to write.")],
     budget: Annotated[str, typer.Option(
-        "--budget", "-b", help="Training budget: a percentage of the training pool (3%) or a "
-                               "sample count (293).")] = "100%",
+        "--budget", "-b", help="Training budget: a percentage of the training pool (3%), a "
+                               "sample count (293), or a sweep time (120s, 2min: what the "
+                               "sweep's first 120 s hold, grey-box included).")] = "100%",
     model: Annotated[str, typer.Option(
         "--model", help="arxk (default: ARX + kernel correction, see README 'Data efficiency "
                         "beyond the paper'), arx, ridge, pinn, physfeat, nn, or both (pinn and nn "
@@ -65,6 +65,10 @@ def fit(
         help="How u is decimated: mean (over the held 0.5 s period) or point (the instant).")
                             ] = "mean",
     force: Annotated[bool, typer.Option(help="Overwrite a non-empty output directory.")] = False,
+    refit: Annotated[bool, typer.Option(
+        "--refit", help="Fit again a module whose model is current (the same sweep content and "
+                        "fit settings as its recorded fit), which a batch skips; the earlier "
+                        "fit is superseded and its output replaced, as with --force.")] = False,
     no_greybox: Annotated[bool, typer.Option(
         "--no-greybox", help="Skip identifying the three-node grey-box model (for `tecctl control "
                              "--estimator`; it costs seconds).")] = False,
@@ -92,43 +96,33 @@ def fit(
     its free-run validation) and stored as the "greybox" entry of each model's meta.json.
     """
     with error_edge():
-        if len(logs) > 1 or workers is not None or cluster is not None:  # tecctl.batch
-            FitOptions(model=model, max_epochs=max_epochs, threads=threads).check()
+        if len(logs) > 1 or workers is not None or cluster is not None:  # api.fit_batch
             from tecctl.commands.fitbatch import fit_batch
 
             fit_batch(logs, out, budget=budget, model=model, seed=seed, max_epochs=max_epochs,
                       plots=plots, lags=not no_lags, u_decimation=u_decimation,
                       greybox=not no_greybox, force=force, json_out=json_out, workers=workers,
-                      cluster=cluster, accept=accept, db=db, station=station, lot=lot)
+                      cluster=cluster, accept=accept, db=db, station=station, lot=lot,
+                      refit=refit)
             return
-        from tecctl.acceptance import spec_option
-        from tecctl.fitting import fit_module, load_fit_inputs, refuse_nonempty_out
-        from tecctl.record_policy import SingleFitRecord
+        from tecctl import api
 
-        log = logs[0]
-        options = FitOptions(budget=budget, model=model, seed=seed, max_epochs=max_epochs,
-                             lags=not no_lags, u_decimation=u_decimation, greybox=not no_greybox,
-                             plots=str(plots) if plots is not None else None, threads=threads)
-        inputs = load_fit_inputs(log, options)  # a bad sweep or budget fails before --out
-        spec = spec_option(accept)
-        options = replace(options, accept=spec.to_dict() if spec is not None else None)
-        record = SingleFitRecord(log, db, station, lot, force)  # refit / changed sweep
-        try:
-            refuse_nonempty_out(out, force, inputs=[log])  # never the log, cwd, or a stranger's
-            with _stage_bar(json_out) as progress:
-                summary = fit_module(inputs, out, options, progress,
-                                     log_sha256=record.log_sha256)
-            for line in summary.warnings:
-                err_console.print(f"warning: {line}", highlight=False, soft_wrap=True,
-                                  markup=False)
-            rec = record.finish(summary, budget)
-        finally:
-            record.close()
+        with _stage_bar(json_out) as progress:
+            summary = api.fit(logs[0], out, budget, model, seed=seed, max_epochs=max_epochs,
+                              lags=not no_lags, u_decimation=u_decimation,
+                              greybox=not no_greybox, plots=plots, threads=threads,
+                              accept=accept, force=force, refit=refit, station=station,
+                              lot=lot, record=db if db is not None else api.DEFAULT_RECORD,
+                              progress=progress)
+        for line in summary.warnings:
+            err_console.print(f"warning: {line}", highlight=False, soft_wrap=True, markup=False)
+        rec = summary.record
         from tecctl.errors import VERDICT_EXIT
 
         code = VERDICT_EXIT.get(summary.verdict or "pass", 1)  # not accepted: non-zero
         if json_out:
-            print_json({**summary.to_dict(), "record": rec})
+            print_json({**summary.to_dict(), "record": rec,
+                        "record_run": None if rec is None else rec.get("run")}, command="fit")
             if code:
                 raise typer.Exit(code)
             return

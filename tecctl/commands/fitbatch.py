@@ -1,6 +1,6 @@
 """``tecctl fit LOG LOG … [--workers N | --cluster ADDR]``: the batch edge over
-:mod:`tecctl.batch` — a progress bar and one line per module on stderr, a summary at the end, and
-a non-zero exit when any module failed."""
+:func:`tecctl.api.fit_batch` — a progress bar and one line per module on stderr, a summary at
+the end, and a non-zero exit when any module failed or was not accepted."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from tecctl.commands.common import err_console, out_console, print_json
-from tecctl.errors import ConfigError
 
 BATCH_FAILED_EXIT = 1
 
@@ -21,6 +20,10 @@ BATCH_FAILED_EXIT = 1
 def _line(r: Any) -> str:
     if not r.ok:
         return f"[red]✗ {r.serial}[/] failed: {r.error}"
+    if r.skipped:
+        verdict = "" if r.verdict is None else f", verdict {r.verdict}"
+        return (f"[dim]= {r.serial} current: fit run {r.run_id}{verdict}, model {r.out} "
+                "(same sweep and settings; --refit fits it again)[/]")
     figs = []
     for v, m in (r.summary or {}).get("models", {}).items():
         figs.append(f"{v} R² {m['metrics']['r2']:.4f}")
@@ -42,19 +45,11 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
               max_epochs: int, plots: Path | None, lags: bool, u_decimation: str,
               greybox: bool, force: bool, json_out: bool, workers: int | None,
               cluster: str | None, accept: str | None, db: str | None,
-              station: str | None, lot: str | None) -> None:
-    from tecctl.acceptance import spec_option
-    from tecctl.batch import FitOptions, run_batch
+              station: str | None, lot: str | None, refit: bool = False) -> None:
+    """The batch through :func:`tecctl.api.fit_batch`: its progress and one line per module on
+    stderr, the summary (table or ``--json``) on stdout, the exit code from the summary."""
+    from tecctl import api
 
-    if workers is not None and cluster is not None:
-        raise ConfigError("--workers and --cluster exclude each other (the cluster has its own)")
-    if workers is not None and workers < 1:
-        raise ConfigError("--workers must be at least 1")
-    spec = spec_option(accept)
-    opts = FitOptions(budget=budget, model=model, seed=seed, max_epochs=max_epochs, lags=lags,
-                      u_decimation=u_decimation, greybox=greybox,
-                      plots=str(plots) if plots is not None else None,
-                      accept=spec.to_dict() if spec is not None else None)
     where = f"on {cluster}" if cluster else f"in {workers or 1} worker process(es)"
     with Progress(TextColumn(f"[bold]fit batch[/] {where}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.description}"), TimeElapsedColumn(), console=err_console,
@@ -73,30 +68,27 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
                                   markup=False)
             bar.update(task, advance=1, description=f"{failed[0]} failed" if failed[0] else "")
 
-        results = run_batch(logs, out, opts, workers=workers or 1, cluster=cluster, db_path=db,
-                            station=station, lot=lot, force=force, on_start=start, on_done=done)
-    bad = [r for r in results if not r.ok]
-    rejected = [r for r in results if r.ok and r.verdict not in (None, "pass")]
+        batch = api.fit_batch(logs, out, budget, model, seed=seed, max_epochs=max_epochs,
+                              lags=lags, u_decimation=u_decimation, greybox=greybox,
+                              plots=plots, accept=accept, workers=workers, cluster=cluster,
+                              force=force, refit=refit, station=station, lot=lot,
+                              record=db if db is not None else api.DEFAULT_RECORD,
+                              on_start=start, on_done=done)
+    results, bad, rejected = batch.results, batch.failed, batch.rejected
     if json_out:
-        print_json({"out": str(out), "workers": workers, "cluster": cluster,
-                    "modules": len(results), "fitted": len(results) - len(bad),
-                    "failed": len(bad), "accepted": sum(r.verdict == "pass" for r in results),
-                    "rejected": len(rejected),
-                    "results": [{k: v for k, v in r.to_dict().items() if k != "summary"}
-                                | {"models": {m: {"path": x["path"], "metrics": x["metrics"],
-                                                  "tensors_sha256": x["tensors_sha256"]}
-                                              for m, x in (r.summary or {}).get("models",
-                                                                               {}).items()}}
-                                for r in results]})
+        print_json(batch.to_dict(), command="fit-batch")
     else:
-        t = Table(title=f"{len(results)} modules: {len(results) - len(bad)} fitted "
-                        f"({sum(r.verdict == 'pass' for r in results)} accepted, "
-                        f"{len(rejected)} rejected), {len(bad)} failed")
-        for c in ("module", "result", "run", "model / error"):
+        current = f"{len(batch.skipped)} current (skipped), " if batch.skipped else ""
+        t = Table(title=f"{len(results)} modules: {len(batch.fitted)} fitted, {current}"
+                        f"{len(batch.accepted)} accepted, {len(rejected)} rejected, "
+                        f"{len(bad)} failed")
+        for c in ("module", "result", "run", "model"):
             t.add_column(c, overflow="fold")
         for r in sorted(results, key=lambda r: r.serial):
-            res = "failed" if not r.ok else (r.verdict or "fitted")
-            t.add_row(r.serial, res, str(r.run_id or "—"), r.out if r.ok else (r.error or ""))
+            # a failed module's error was its line above: once is enough
+            res = "failed" if not r.ok else (r.verdict or "fitted") + (
+                " (current)" if r.skipped else "")
+            t.add_row(r.serial, res, str(r.run_id or "—"), r.out if r.ok else "—")
         out_console.print(t)
     if bad:
         err_console.print(f"[bold red]error:[/] {len(bad)} of {len(results)} modules failed: "
@@ -105,4 +97,7 @@ def fit_batch(logs: list[Path], out: Path, *, budget: str, model: str, seed: int
     if rejected:  # every module fitted, but not every one is accepted: the worst verdict's code
         from tecctl.errors import VERDICT_EXIT
 
-        raise typer.Exit(max(VERDICT_EXIT.get(r.verdict or "pass", 1) for r in rejected))
+        # a rejected module first: the one a line must not ship, whatever else the batch holds
+        verdicts = {r.verdict for r in rejected}
+        raise typer.Exit(next((VERDICT_EXIT[v] for v in ("reject", "model-unidentified",
+                                                          "unchecked") if v in verdicts), 1))

@@ -1,7 +1,10 @@
-"""``tecctl drivers`` and ``tecctl profiles``."""
+"""``tecctl drivers``, ``tecctl profiles`` and ``tecctl schema``."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
+import typer
 from rich.table import Table
 
 from tecctl.commands.common import JsonOpt, out_console, print_json
@@ -13,9 +16,12 @@ def drivers(json_out: JsonOpt = False) -> None:
 
     d = available_drivers()
     if json_out:
-        print_json({k: {"target": v[0], "description": v[1]} for k, v in d.items()})
+        print_json({"drivers": {k: {"target": v[0], "description": v[1]}
+                                for k, v in d.items()}}, command="drivers")
         return
-    t = Table("driver", "description", "implemented by")
+    t = Table()
+    for c in ("driver", "description", "implemented by"):  # folded, never cut at 80 columns
+        t.add_column(c, overflow="fold")
     for name, (target, desc) in d.items():
         t.add_row(name, desc, target)
     out_console.print(t)
@@ -27,9 +33,31 @@ def profiles(json_out: JsonOpt = False) -> None:
 
     rows = list_profiles()
     if json_out:
-        print_json(dict(rows))
+        print_json({"profiles": dict(rows)}, command="profiles")
         return
-    t = Table("profile", "description")
+    t = Table()
+    for c in ("profile", "description"):
+        t.add_column(c, overflow="fold")
     for name, desc in rows:
         t.add_row(name, desc)
     out_console.print(t)
+
+
+def schema(
+    command: Annotated[str | None, typer.Argument(
+        help="One command's output (e.g. fit, 'modules list'); default every command's.",
+        metavar="[COMMAND]")] = None,
+) -> None:
+    """Print the JSON Schema (draft 2020-12) of every command's --json output: schema
+    tecctl/1, one object per command with `schema` and `command` first.
+
+    Example: tecctl schema fit > fit.schema.json
+    """
+    import json
+    import sys
+
+    from tecctl.commands.common import error_edge
+    from tecctl.outputs import json_schema
+
+    with error_edge():
+        sys.stdout.write(json.dumps(json_schema(command), indent=2) + "\n")

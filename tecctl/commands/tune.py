@@ -18,26 +18,29 @@ from tecctl.commands.common import (
     BaudOpt,
     ChannelOpt,
     CurrentLimitOpt,
+    DbOpt,
     DriverOpt,
     InterfaceOpt,
     JsonOpt,
+    LotOpt,
     ModuleOpt,
     NoCheckOpt,
     PolarityOpt,
     PortOpt,
     PresetOpt,
     RealtimeOpt,
+    StationOpt,
     TcMaxOpt,
     TcMinOpt,
     TimeoutOpt,
-    build_driver,
     err_console,
     error_edge,
-    make_limits,
     out_console,
     print_json,
+    step_bars,
 )
 from tecctl.inputs import MAX_DURATION_S, TEMP_RANGE, option_check
+from tecctl.station import StationFileOpt
 
 
 def tune(
@@ -96,63 +99,43 @@ def tune(
         help="Trials the search may run on the driver (about 31 s each on a board).")] = 150,
     force: Annotated[bool, typer.Option(help="Overwrite an existing gains file.")] = False,
     json_out: JsonOpt = False,
+    station_file: StationFileOpt = None,
+    db: DbOpt = None,
+    station: StationOpt = None,
+    lot: LotOpt = None,
+    period: Annotated[str, typer.Option(
+        "--period", callback=option_check("--period"),
+        help="Control period of the test, the check and the search: auto (default: 10 ms on "
+             "the simulator; on a board the fastest period its link sustains, said on stderr) "
+             "or seconds. The gains file records it: `control` runs them at that period only.")
+                      ] = "auto",
 ) -> None:
     """Identify the module (relay or step test through the driver, or --from-log a sweep), derive
     PID gains by a documented rule (AMIGO or SIMC), and check them with a closed-loop step on the
     same driver, detuning until the loop settles into ±10 mK with small overshoot and no
     sustained oscillation; only gains that passed are written (else exit 5).
     `tecctl control -c autotuned-pid --gains FILE` uses them."""
-    from tecctl.control.autotune import METHODS, RULES
-    from tecctl.control.tunepipe import tune_verified
-    from tecctl.driver import get_driver_class
-    from tecctl.errors import ConfigError
+    from tecctl import api
 
     with error_edge():
-        if method not in METHODS:
-            raise ConfigError(f"--method {method!r}: choose one of {', '.join(METHODS)}")
-        rule = rule or ("simc" if from_log is not None else "amigo")
-        if rule not in RULES:
-            raise ConfigError(f"--rule {rule!r}: choose one of {', '.join(RULES)}")
-        if check_tries < 1 or not 0.0 < detune < 1.0 or not check_step != 0.0:
-            raise ConfigError("--check-tries must be >= 1, --detune in (0, 1) and --check-step "
-                              "non-zero")
-        if search and search_evals < 2:
-            raise ConfigError("--search-evals must be >= 2 (or pass --no-search)")
-        if out.exists() and not force:
-            raise ConfigError(f"{out} exists; pass --force to overwrite it")
-        model = stats = None
-        if from_log is not None:
-            from tecctl.control.fromlog import identify_from_log
-
-            model, stats = identify_from_log(from_log, setpoint)
-        limits = make_limits(current_limit, tc_min, tc_max)
-        if not tc_min < setpoint < tc_max:
-            raise ConfigError(f"--setpoint {setpoint:g} °C is outside the Tc safety window "
-                              f"({tc_min:g} .. {tc_max:g} °C)")
-        cls = get_driver_class(driver)
-        drv = build_driver(cls, limits, preset=preset, module=module, seed=seed,
-                           realtime=realtime, polarity=polarity, port=port, address=address, baud=baud,
-                           interface=interface, channel=channel, timeout=timeout)
-        test_opts: dict[str, float] = {"preroll_s": preroll}
-        if method == "relay":
-            test_opts.update(relay_a=relay_a, hysteresis_k=1e-3 * hysteresis_mk)
-        with drv, _search_progress(search and not json_out, search_evals) as progress:
-            from tecctl.commands.check import check_board
-
-            check_board(drv, skip=no_check)
-            # the module is driven from here on (minutes on a board): say so before it starts
-            what = "the closed-loop check" if from_log is not None else f"the {method} test"
-            err_console.print(f"[dim]tune: {what} on {driver} at {setpoint:g} °C (the output "
-                              f"is on until it ends)[/]", highlight=False)
-            res = tune_verified(drv, method, rule, setpoint, test_opts, model=model,
-                                model_stats=stats, limit_a=float(limits.current_a),
-                                check_step=check_step, check_tries=check_tries, detune=detune,
-                                search=search, search_evals=search_evals, progress=progress)
-        res.test["module"] = module
-        out.parent.mkdir(parents=True, exist_ok=True)
-        res.save(out)
+        spec = api.driver(driver, module=module, preset=preset, realtime=realtime,
+                          polarity=polarity, current_limit=current_limit, tc_min=tc_min,
+                          tc_max=tc_max, port=port, address=address, baud=baud,
+                          interface=interface, channel=channel, timeout=timeout)
+        show = not json_out and err_console.is_terminal
+        with _tune_progress(show, search_evals if search else 0) as (phases, progress):
+            done = api.tune(spec, out, method=method, rule=rule, from_log=from_log,
+                            setpoint=setpoint, check_step=check_step, check_tries=check_tries,
+                            detune=detune, relay_a=relay_a, hysteresis_mk=hysteresis_mk,
+                            preroll=preroll, search=search, search_evals=search_evals,
+                            seed=seed, force=force, check=not no_check, station=station,
+                            lot=lot, record=db if db is not None else api.DEFAULT_RECORD,
+                            progress=progress, phase_progress=phases,
+                            say=lambda line: err_console.print(line, highlight=False),
+                            period=period)
+        res, rule = done.result, done.result.rule
         if json_out:
-            print_json({"out": str(out), **res.to_dict()})
+            print_json(done.to_dict(), command="tune")
         else:
             f = res.fopdt
             ver = res.verification
@@ -185,18 +168,22 @@ def tune(
                                   "(`-c auto` runs autotuned-pid)")
 
 
+SearchFn = Callable[[int, int, float], None]
+
+
 @contextmanager
-def _search_progress(show: bool, total: int) -> Iterator[Callable[[int, int, float], None] | None]:
-    """A progress bar on stderr for the search's trials (none with --json or --no-search)."""
-    if not show:
-        yield None
-        return
-    from rich.progress import Progress
+def _tune_progress(show: bool, search_evals: int
+                   ) -> Iterator[tuple[Callable[..., None] | None, SearchFn | None]]:
+    """Progress on stderr (:func:`step_bars`), one row per phase (pre-roll, relay or step test,
+    each closed-loop check) and one for the gain search's trials; none with --json or off a
+    terminal."""
+    with step_bars(show) as phase:
+        if phase is None or not search_evals:
+            yield phase, None
+            return
 
-    with Progress(console=err_console, transient=True) as bar:
-        task = bar.add_task("closed-loop gain search", total=total)
+        def trials(done: int, _total: int, best: float) -> None:
+            phase("closed-loop gain search", done / search_evals,
+                  f"gain search (best {best:.2f})")
 
-        def update(done: int, _total: int, best: float) -> None:
-            bar.update(task, completed=done, description=f"gain search (best {best:.2f})")
-
-        yield update
+        yield phase, trials

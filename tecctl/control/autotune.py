@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -127,7 +128,8 @@ def tuning_from_model(model: Fopdt, method: str, rule: str, dt: float, limit_a: 
     test = {**test, "period_dt_s": dt}
     if rule == "simc":
         test["tau_c_s"] = simc_tau_c(model, dt, tau_c_s)
-    return TuneResult(method, rule, kp, ki, kd, b, tf, tt, model, test, limit_a=limit_a)
+    return TuneResult(method, rule, kp, ki, kd, b, tf, tt, model, test, limit_a=limit_a,
+                      period_s=dt)
 
 
 def fopdt_from_relay(gain: float, amplitude_k: float, relay_a: float, hysteresis_k: float,
@@ -146,7 +148,15 @@ def fopdt_from_relay(gain: float, amplitude_k: float, relay_a: float, hysteresis
 
 
 # -- tests on a driver -----------------------------------------------------------------------
-def _hold(driver: Driver, setpoint: float, dt: float, preroll_s: float) -> float:
+#: ``progress(phase, fraction)``: the test's phase ("pre-roll", "relay test 1/2", …) and how far
+#: it is (0..1; a relay phase ends early once its oscillation is measured)
+PhaseProgress = Callable[[str, float], None]
+#: cycles between progress calls (a 10 ms loop: four a second)
+PROGRESS_EVERY = 25
+
+
+def _hold(driver: Driver, setpoint: float, dt: float, preroll_s: float,
+          progress: PhaseProgress | None = None) -> float:
     """Bring the module to ``setpoint`` and return the bias current that holds it: the
     simulator's settle, or, on a board, a gentle PI for ``preroll_s`` seconds (mean current over
     its last quarter)."""
@@ -170,12 +180,15 @@ def _hold(driver: Driver, setpoint: float, dt: float, preroll_s: float) -> float
         driver.set_current(u)
         if k >= 3 * n // 4:
             us.append(u)
+        if progress is not None and k % PROGRESS_EVERY == 0:
+            progress("pre-roll", k / n)
     return float(np.mean(us))
 
 
 def _relay_phase(driver: Any, setpoint: float, u0: float, d1: float, d2: float,
                  hysteresis_k: float, periods: int, min_time_s: float, max_time_s: float,
-                 dt: float) -> dict[str, Any]:
+                 dt: float, progress: PhaseProgress | None = None,
+                 phase: str = "relay test") -> dict[str, Any]:
     """One relay run at ``setpoint``; the statistics of its second half (whole periods)."""
     clock = driver.clock
     driver.set_target(setpoint)
@@ -200,6 +213,8 @@ def _relay_phase(driver: Any, setpoint: float, u0: float, d1: float, d2: float,
         if len(switches) >= periods + 2 and k * dt >= min_time_s:
             k_end = k
             break
+        if progress is not None and k % PROGRESS_EVERY == 0:
+            progress(phase, k / n)
     if len(switches) < 3:
         raise ConfigError(f"relay test: no sustained oscillation within {max_time_s:g} s "
                           f"(relay +{d1:g}/-{d2:g} A, hysteresis {1e3 * hysteresis_k:g} mK)")
@@ -218,7 +233,8 @@ def _relay_phase(driver: Any, setpoint: float, u0: float, d1: float, d2: float,
 def relay_test(driver: Any, setpoint: float = 25.0, relay_a: float = 0.3,
                hysteresis_k: float = 0.01, periods: int = 4, min_time_s: float = 30.0,
                max_time_s: float = 120.0, gain_step_k: float = 0.5, preroll_s: float = 60.0,
-               dt: float | None = None) -> dict[str, Any]:
+               dt: float | None = None, progress: PhaseProgress | None = None
+               ) -> dict[str, Any]:
     """Run the relay test on an open driver; returns its measurements and the FOPDT fitted from
     them (``"fopdt"``).
 
@@ -228,13 +244,13 @@ def relay_test(driver: Any, setpoint: float = 25.0, relay_a: float = 0.3,
     relay reads K off one run, mean(y)/mean(u); on a TEC, whose static gain is ~100× its gain at
     the relay frequency, both means are ~0 and that ratio is noise.)"""
     dt = driver_period(driver) if dt is None else dt
-    u0 = _hold(driver, setpoint, dt, preroll_s)
+    u0 = _hold(driver, setpoint, dt, preroll_s, progress)
     lim = driver.limits.current_a
     d = min(relay_a, lim - abs(u0))
     one = _relay_phase(driver, setpoint, u0, d, d, hysteresis_k, periods, min_time_s,
-                       max_time_s, dt)
+                       max_time_s, dt, progress, "relay test 1/2")
     two = _relay_phase(driver, setpoint + gain_step_k, u0, d, d, hysteresis_k, periods,
-                       min_time_s, max_time_s, dt)
+                       min_time_s, max_time_s, dt, progress, "relay test 2/2")
     driver.set_current(u0)
     du = two["mean_u"] - one["mean_u"]
     gain = (two["mean_y"] - one["mean_y"]) / du if abs(du) > 1e-9 else math.nan
@@ -269,12 +285,12 @@ def fit_fopdt(t: np.ndarray, y: np.ndarray, du: float) -> Fopdt:
 
 
 def step_test(driver: Any, setpoint: float = 25.0, step_fraction: float = 0.1,
-              duration_s: float = 30.0, preroll_s: float = 60.0, dt: float | None = None
-              ) -> dict[str, Any]:
+              duration_s: float = 30.0, preroll_s: float = 60.0, dt: float | None = None,
+              progress: PhaseProgress | None = None) -> dict[str, Any]:
     """Open-loop current step of ``step_fraction`` of the limit from the held setpoint; returns
     the raw record summary and the fitted FOPDT (``"fopdt"``)."""
     dt = driver_period(driver) if dt is None else dt
-    u0 = _hold(driver, setpoint, dt, preroll_s)
+    u0 = _hold(driver, setpoint, dt, preroll_s, progress)
     lim = driver.limits.current_a
     du = step_fraction * lim
     if u0 + du > lim:
@@ -292,6 +308,8 @@ def step_test(driver: Any, setpoint: float = 25.0, step_fraction: float = 0.1,
         if k == 0:
             y0.append(s.tc)
             driver.set_current(u0 + du)
+        if progress is not None and k % PROGRESS_EVERY == 0:
+            progress("step test", k / n)
     driver.set_current(u0)
     t = np.arange(n) * dt
     base = float(y0[0])
@@ -301,14 +319,16 @@ def step_test(driver: Any, setpoint: float = 25.0, step_fraction: float = 0.1,
 
 
 def autotune(driver: Any, method: str = "relay", rule: str = "amigo", setpoint: float = 25.0,
+             dt: float | None = None, progress: PhaseProgress | None = None,
              **test_options: Any) -> TuneResult:
-    """Run the identification test on an *open* driver and derive the gains by ``rule``
-    (unverified: :func:`tune_verified` adds the closed-loop check)."""
-    dt = driver_period(driver)
+    """Run the identification test on an *open* driver at the period ``dt`` (s; None:
+    :func:`driver_period`) and derive the gains by ``rule`` for that period (unverified:
+    :func:`tune_verified` adds the closed-loop check)."""
+    dt = driver_period(driver) if dt is None else dt
     if method == "relay":
-        test = relay_test(driver, setpoint, dt=dt, **test_options)
+        test = relay_test(driver, setpoint, dt=dt, progress=progress, **test_options)
     elif method == "step":
-        test = step_test(driver, setpoint, dt=dt, **test_options)
+        test = step_test(driver, setpoint, dt=dt, progress=progress, **test_options)
     else:
         raise ConfigError(f"unknown tuning method {method!r}; choose one of {', '.join(METHODS)}")
     model: Fopdt = test.pop("fopdt")

@@ -106,11 +106,20 @@ def choose_auto(resources: ControllerResources) -> tuple[str, str | None]:
         if check["passed"]:
             return "mpc", None
         why = f"mpc failed its check on the identified model ({'; '.join(check['failures'])})"
+    from tecctl.control.period import no_verified_controller, pid_covers, same_period
+
     tuning = resources.tuning
+    if tuning is not None and not same_period(tuning.period_s, resources.dt):
+        # a controller whose check does not cover the run's period is never auto's pick
+        why = (f"{why}; the gains were verified at {1e3 * tuning.period_s:g} ms, not this "
+               f"run's {1e3 * resources.dt:g} ms")
+        tuning = None
     if tuning is not None and tuning.searched is not None and tuning.searched.verified:
         return "searched-pid", why
     if tuning is not None:
         return "autotuned-pid", why
+    if not pid_covers(resources.dt):
+        raise no_verified_controller(resources.dt, why)
     return "pid", why
 
 

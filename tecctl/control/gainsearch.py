@@ -196,7 +196,7 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
             return seen[key]
         try:
             out = run_closed_loop(driver, SearchedPid(gains_at(start, theta)), scen, dt=dt,
-                                  preroll_s=preroll[0])
+                                  preroll_s=preroll[0], leave_output_on=True)
         except LimitTrip as exc:
             # the driver stopped this trial (window or runaway watch) and disabled the output:
             # the gains are infeasible; a few such trials are a search, more are a module
@@ -278,7 +278,7 @@ def search_gains(driver: Any, start: TuneResult, setpoint: float | None = None,
         cand = gains_at(start, trial.theta)
         try:
             out = run_closed_loop(driver, SearchedPid(cand), check, dt=dt,
-                                  preroll_s=preroll[0])
+                                  preroll_s=preroll[0], leave_output_on=True)
         except LimitTrip as exc:  # stopped by the driver: not these gains
             trips.append(str(exc))
             if len(trips) > MAX_TRIPS:

@@ -9,7 +9,8 @@ surrogate variant (``pinn``, the paper's proposal, ``nn``, ``physfeat``, ``arxk`
 - ``<variant>+pid+pull``, tecctl's addition: the same blend and PID, but both on the trajectory
   error r_f − T, and the surrogate asked for the trajectory's slope plus a proportional-integral
   pull of the measurement onto the trajectory, inverted with the one-pass grid search
-  (:class:`SurrogateInverter`, one batched network call per cycle instead of 13).
+  (:class:`SurrogateInverter`, one batched network call per cycle instead of the bisection's 14:
+  the two bounds, then 13 halvings).
 """
 
 from __future__ import annotations
@@ -168,8 +169,11 @@ class SurrogateInverter:
     taken from the quadratic through the crossing cell and its neighbour. The default, one round
     of 33 points, brackets the root to 3 A / 32 ≈ 0.094 A — five bisection levels in a single
     network pass — and the quadratic refinement is exact for the one-node physics (quadratic in
-    u) and within 1.3 mA of a 14-level bisection on the paper-preset PINN (0.24 mA median);
-    ``rounds = 2`` refines further for rougher models (13 × 2: 0.02 mA, ~25 % more compute). Where the prediction is not monotonic, the crossing nearest the
+    u) and within 2 mA of a deep bisection on a curved, non-polynomial model
+    (tests/test_control.py); in closed loop on the paper-preset PINN the two inversions give the
+    same step and disturbance figures to the reported digit (control.md's ablation, last two
+    rows). ``rounds = 2`` refines further for rougher models. Where the prediction is not
+    monotonic, the crossing nearest the
     previous solution is taken; with no crossing the bound closest to the target is.
     """
 
@@ -291,7 +295,8 @@ class ReferenceModel:
     u = 0.8·u_ff + 0.2·u_fb, so any bias of the surrogate's holding current is only 20 % corrected
     by the PID. At rest the desired rate is 0 K/s plus the pull. The defaults are
     :data:`PAPER_TRAJECTORY` and :data:`PULL_DEFAULTS`; :data:`CONSTANTS_CHOSEN_ON` says where
-    they were chosen (``benchmarks/tune_hybrid.py`` tunes them on SN1001-SN1004).
+    they were chosen (``benchmarks/tune_hybrid.py``, on tuning modules from SN1001-SN1004, none
+    of which a report evaluates).
     """
 
     def __init__(self, tau_s: float | None = None, max_rate_ks: float | None = None,

@@ -4,7 +4,10 @@ Time comes from the driver's clock: on hardware (and ``sim --realtime``) the mon
 each cycle starts at ``t0 + k·dt`` (deadlines do not drift); on the simulator without
 ``--realtime`` a virtual clock that jumps, so a 100 s scenario takes what the CPU needs.
 The loop records the cycle-start error (jitter), the compute latency of the controller alone,
-and overruns (a cycle that ended after the next one should have started).
+overruns (a cycle that ended after the next one should have started) and, for every sample, when
+it was taken (the driver's timestamp of the reading, logged as ``t_meas_s`` beside the scheduled
+``t_s``). Overruns above :data:`OVERRUN_WARN_FRACTION` of the cycles and a p99 jitter above
+:data:`JITTER_WARN_PERIODS` of the period are warnings (:meth:`LoopResult.timing_warnings`).
 """
 
 from __future__ import annotations
@@ -18,12 +21,18 @@ import numpy as np
 
 from tecctl.control.controllers import Controller
 from tecctl.control.metrics import compute_metrics
-from tecctl.control.plantcontrols import require_plant_controls
+from tecctl.control.plantcontrols import AGING_UPDATE_S, require_aging, require_plant_controls
 from tecctl.control.scenarios import Scenario
 from tecctl.driver import Driver
 from tecctl.log.writer import LogWriter
 
-CONTROL_COLUMNS = ["setpoint_c", "u_ff_a", "u_fb_a", "alpha_ff", "dist_a"]
+#: ``i_measured``: 1 where ``i_meas_a`` is the board's readback, 0 where the cycle skipped it and
+#: the column holds the commanded current (a sparse readback, :class:`PeriodChoice`)
+CONTROL_COLUMNS = ["setpoint_c", "u_ff_a", "u_fb_a", "alpha_ff", "dist_a", "i_measured"]
+#: a run with more overruns than this fraction of its cycles is warned about (the issue's 1 %)
+OVERRUN_WARN_FRACTION = 0.01
+#: a p99 cycle-start jitter above this many periods is warned about
+JITTER_WARN_PERIODS = 0.5
 
 
 @dataclass
@@ -48,6 +57,12 @@ class LoopResult:
     th_est: np.ndarray | None = None
     #: a supervised run's switches to the safe PID (t_s, reason, from, to); see supervisor.py
     supervisor_events: list[dict[str, Any]] = field(default_factory=list)
+    #: when each sample was taken (the driver's reading time, s since the run's start), (n,)
+    t_meas: np.ndarray | None = None
+    #: the period the loop ran at (s)
+    period_s: float = 0.01
+    #: whether each sample's current was measured (False: the commanded one), (n,)
+    current_measured: np.ndarray | None = None
 
     def timing(self) -> dict[str, float]:
         j, c = np.abs(self.jitter_s), self.compute_s
@@ -55,13 +70,28 @@ class LoopResult:
                 "jitter_p99_ms": 1e3 * float(np.percentile(j, 99)),
                 "compute_p50_ms": 1e3 * float(np.percentile(c, 50)),
                 "compute_p99_ms": 1e3 * float(np.percentile(c, 99)),
-                "overruns": float(self.overruns)}
+                "overruns": float(self.overruns),
+                "overrun_pct": 100.0 * self.overruns / max(len(self.t), 1),
+                "period_ms": 1e3 * self.period_s}
+
+    def timing_warnings(self) -> list[str]:
+        """One line per timing goal the run missed (overruns, jitter); [] when it kept time."""
+        out = []
+        tm = self.timing()
+        if self.overruns > OVERRUN_WARN_FRACTION * len(self.t):
+            out.append(f"{self.overruns} overruns in {len(self.t)} cycles "
+                       f"({tm['overrun_pct']:.1f} % > {100 * OVERRUN_WARN_FRACTION:g} %) at a "
+                       f"{tm['period_ms']:g} ms period: the host or the link cannot keep it")
+        if tm["jitter_p99_ms"] > JITTER_WARN_PERIODS * tm["period_ms"]:
+            out.append(f"cycle-start jitter p99 {tm['jitter_p99_ms']:.2f} ms exceeds "
+                       f"{JITTER_WARN_PERIODS:g} of the {tm['period_ms']:g} ms period")
+        return out
 
 
 def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, dt: float = 0.01,
                     writer: LogWriter | None = None,
                     progress: Callable[[float, float, float], None] | None = None,
-                    preroll_s: float = 0.0) -> LoopResult:
+                    preroll_s: float = 0.0, leave_output_on: bool = False) -> LoopResult:
     """Run ``scenario`` with ``controller`` on an *open* driver and return what happened.
 
     The caller owns the driver's context (the output is disabled on every way out) and the
@@ -71,19 +101,29 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
     :class:`~tecctl.control.plantcontrols.PlantControls` (else a ConfigError, before anything
     runs). Each cycle's setpoint is declared to the driver's runaway watch
     (:meth:`~tecctl.driver.Driver.set_target`).
+
+    The output is enabled only while the loop controls it: the log's bookkeeping (a durable
+    ``meta.json`` write, fsynced, which a busy disk can stretch past a board's watchdog) happens
+    before it is enabled and after the last cycle has disabled it, as in a sweep. A caller that
+    runs the next loop at once and wants it to start bumplessly from this one's held current
+    (a gain search's trials) passes ``leave_output_on`` and keeps the gap short.
     """
     controls = require_plant_controls(scenario, driver)
+    ager = require_aging(scenario, driver)  # a long hold across the module's aging
     clock = driver.clock
     n = round(scenario.duration / dt)
     t_arr = np.empty(n)
     meas, cur, sp, uff, ufb = (np.empty(n) for _ in range(5))
-    jit, comp = np.empty(n), np.empty(n)
+    jit, comp, t_meas = np.empty(n), np.empty(n), np.empty(n)
+    measured = np.ones(n, dtype=bool)
     truth = np.full((n, 3), np.nan)
     est = np.full((n, 2), np.nan)
     has_truth = has_est = False
     overruns = 0
 
     hold = None if controls is None else float(controls.settle_at(scenario.initial_tc))
+    if writer is not None:
+        writer.begin_run({"scenario": scenario.name, "controller": controller.name})
     driver.enable_output()
     if hold is not None:
         driver.set_current(hold)
@@ -100,13 +140,13 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
             s = driver.read()
             driver.set_current(controller.update(scenario.initial_tc, s.tc, s.current, dt))
             k += 1
-    if writer is not None:
-        writer.begin_run({"scenario": scenario.name, "controller": controller.name})
 
     kinds = {d.kind for d in scenario.disturbances}
     # the disturbances are offsets from the plant's environment at the start
     base_q = controls.plant.q_laser if controls is not None else 0.0
     base_ta = controls.plant.t_amb if controls is not None else 0.0
+    hours0 = ager.operating_hours if ager is not None else 0.0
+    aging_every = max(1, round(AGING_UPDATE_S / dt))
     t0 = clock.now()
     for k in range(n):
         target = t0 + k * dt
@@ -118,6 +158,8 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
                 controls.set_heat_load(base_q + scenario.disturbance("heat_load", tk))
             if "ambient" in kinds:
                 controls.set_ambient(base_ta + scenario.disturbance("ambient", tk))
+        if ager is not None and k % aging_every == 0:
+            ager.set_operating_hours(hours0 + scenario.aging_hours_per_s * tk)
         r = scenario.setpoint(tk)
         driver.set_target(r)
         s = driver.read()
@@ -127,6 +169,8 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
         d = scenario.disturbance("current", tk) if "current" in kinds else 0.0
         driver.set_current(u + d)
         t_arr[k], meas[k], cur[k], sp[k] = tk, s.tc, s.current, r
+        t_meas[k] = s.t - t0
+        measured[k] = s.current_measured
         uff[k] = controller.last.get("u_ff", 0.0)
         ufb[k] = controller.last.get("u_fb", u)
         jit[k] = start - target
@@ -137,20 +181,26 @@ def run_closed_loop(driver: Driver, controller: Controller, scenario: Scenario, 
             has_truth = True
             truth[k] = (s.truth["tc"], s.truth["tm"], s.truth["th"])
         if writer is not None:
-            writer.write(tk, s, u + d, extra={
-                "setpoint_c": r, "u_ff_a": uff[k], "u_fb_a": ufb[k],
-                "alpha_ff": controller.last.get("alpha_ff", 0.0), "dist_a": d})
+            # a retried current write held the previous command longer: the row is late too
+            writer.write(tk, s, u + d, t_meas=t_meas[k], t_cmd=driver.command_landed_at - t0,
+                         command_late=driver.command_retried,
+                         extra={"setpoint_c": r, "u_ff_a": uff[k], "u_fb_a": ufb[k],
+                                "alpha_ff": controller.last.get("alpha_ff", 0.0), "dist_a": d,
+                                "i_measured": float(s.current_measured)})
         if clock.now() > target + dt:
             overruns += 1
         if progress is not None and k % 100 == 0:
             progress(tk, s.tc, u)
     driver.set_target(None)
+    if not leave_output_on:
+        driver.disable_output()
     if writer is not None:
         writer.end_run()
     res = LoopResult(t_arr, meas, truth[:, 0] if has_truth else None,
                      truth[:, 1] if has_truth else None, truth[:, 2] if has_truth else None,
                      sp, cur, uff, ufb, jit, comp, overruns,
-                     tm_est=est[:, 0] if has_est else None, th_est=est[:, 1] if has_est else None)
+                     tm_est=est[:, 0] if has_est else None, th_est=est[:, 1] if has_est else None,
+                     t_meas=t_meas, period_s=dt, current_measured=measured)
     scored = res.tc_true if res.tc_true is not None else meas
     res.metrics = compute_metrics(t_arr, scored, scenario)
     if has_est and res.tm_true is not None and res.th_true is not None:

@@ -61,3 +61,32 @@ def require_plant_controls(scenario: Scenario, driver: object) -> PlantControls 
                           f"only a simulated plant can do; driver {name!r} cannot (use --driver "
                           "sim, or a scenario without heat_load/ambient disturbances)")
     return None
+
+
+@runtime_checkable
+class AgingControls(Protocol):
+    """A driver whose module can age during a run (the simulator, :mod:`tecctl.plant.aging`)."""
+
+    @property
+    def operating_hours(self) -> float:
+        """The module's operating hours now."""
+
+    def set_operating_hours(self, hours: float) -> None:
+        """Age the module to ``hours``, keeping its state."""
+
+
+#: how often (s of scenario time) a long hold moves the module's age: often enough that no step
+#: of the drift is visible in the loop, rarely enough to cost nothing per cycle
+AGING_UPDATE_S = 1.0
+
+
+def require_aging(scenario: Scenario, driver: object) -> AgingControls | None:
+    """``driver`` as :class:`AgingControls` when ``scenario`` ages the module (None when it does
+    not); a ConfigError when it does and the driver cannot."""
+    if not scenario.aging_hours_per_s:
+        return None
+    if isinstance(driver, AgingControls):
+        return driver
+    name = getattr(driver, "name", type(driver).__name__)
+    raise ConfigError(f"scenario {scenario.name!r} ages the module ([aging]), which only a "
+                      f"simulated plant can do; driver {name!r} cannot (use --driver sim)")

@@ -11,6 +11,9 @@ A scenario file (built-ins in ``profiles/scenarios/``; any path works)::
     start = 30.0               # "heat_load": added to the laser heat load (W, simulator only)
     duration = 1.0             # "ambient": added to the ambient temperature (K, simulator only),
     amplitude = 0.4            #   ramped linearly over the duration (a drift)
+    [aging]                    # optional: a long hold across the module's aging (simulator)
+    hours_per_s = 15.0         # operating hours the module ages per simulated second
+                               #   (fast-forward; the driver's --aging profile says how)
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class Scenario:
     setpoints: list[tuple[float, float]]
     disturbances: list[Disturbance] = field(default_factory=list)
     source: str = ""
+    #: operating hours the module ages per simulated second (0: it does not age in the run)
+    aging_hours_per_s: float = 0.0
 
     def setpoint(self, t: float) -> float:
         value = self.setpoints[0][1]
@@ -80,7 +85,9 @@ class Scenario:
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "duration": self.duration, "initial_tc": self.initial_tc,
                 "setpoints": [list(s) for s in self.setpoints],
-                "disturbances": [d.__dict__ for d in self.disturbances]}
+                "disturbances": [d.__dict__ for d in self.disturbances],
+                **({"aging": {"hours_per_s": self.aging_hours_per_s}}
+                   if self.aging_hours_per_s else {})}
 
 
 def parse_scenario(doc: dict[str, Any], source: str) -> Scenario:
@@ -113,8 +120,9 @@ def parse_scenario(doc: dict[str, Any], source: str) -> Scenario:
                                     float(d["amplitude"])))
         except (KeyError, TypeError, ValueError):
             raise ConfigError(f"{source}: a disturbance needs start, duration, amplitude") from None
+    aging = float((doc.get("aging") or {}).get("hours_per_s", 0.0))
     return Scenario(str(doc.get("name", Path(source).stem)), str(doc.get("description", "")),
-                    duration, initial, setpoints, dist, source)
+                    duration, initial, setpoints, dist, source, aging)
 
 
 def builtin_scenarios() -> dict[str, Any]:

@@ -106,6 +106,9 @@ class TuneResult:
     #: ``prefilter_large_s`` (at and above ``large_k``; ``setpoint_weight`` and
     #: ``prefilter_s`` hold at and below ``small_k``); None: no schedule
     schedule: dict[str, float] | None = None
+    #: the control period (s) the gains were derived and verified at: they hold at that period
+    #: only (a file written before this field: the 10 ms design period)
+    period_s: float = 0.01
 
     def make_pid(self) -> PID:
         """The feedback PID (unit setpoint weight: the rule's weight b is applied by

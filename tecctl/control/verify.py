@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -118,7 +119,8 @@ def verify_gains(driver: Any, tuning: TuneResult, setpoint: float | None = None,
                  step_k: float = 1.0, hold_s: float = 20.0, max_tries: int = 6,
                  detune_factor: float = 0.7, max_overshoot_k: float | None = None,
                  max_settling_s: float | None = None, osc_window_s: float = 5.0,
-                 preroll_s: float = 30.0, dt: float = 0.01) -> TuneResult:
+                 preroll_s: float = 30.0, dt: float = 0.01,
+                 progress: Callable[[str, float], None] | None = None) -> TuneResult:
     """Check ``tuning`` in closed loop on the *open* ``driver`` (see the module docstring) and
     detune until a try passes.
 
@@ -127,6 +129,7 @@ def verify_gains(driver: Any, tuning: TuneResult, setpoint: float | None = None,
     :param max_settling_s: default ``hold_s`` / 2.
     :param preroll_s: on a board (no :class:`PlantControls`), seconds the PID under test holds
         the start setpoint before each try (the simulator settles instead).
+    :param progress: ``progress(phase, fraction)``: "closed-loop check, try N" and how far.
     :returns: a copy of ``tuning`` with the passing try's gains and its ``verification``.
     :raises VerificationFailed: no try passed (the error holds every try).
     """
@@ -142,9 +145,16 @@ def verify_gains(driver: Any, tuning: TuneResult, setpoint: float | None = None,
                        criteria)
     board_preroll = 0.0 if isinstance(driver, PlantControls) else preroll_s
     factor = 1.0
-    for _ in range(max_tries):
+    for n_try in range(1, max_tries + 1):
         trial = detuned(tuning, factor) if factor != 1.0 else tuning
-        out = run_closed_loop(driver, AutotunedPid(trial), scen, dt=dt, preroll_s=board_preroll)
+
+        def show(t: float, tc: float, u: float, phase: str = f"closed-loop check, try {n_try}"
+                 ) -> None:
+            if progress is not None:
+                progress(phase, t / scen.duration)
+
+        out = run_closed_loop(driver, AutotunedPid(trial), scen, dt=dt, preroll_s=board_preroll,
+                              progress=show)
         tc = out.tc_true if out.tc_true is not None else out.tc_meas
         metrics, failures = score_try(out.t, tc, scen, criteria)
         ver.tries.append(VerifyTry(trial.kp, trial.ki, trial.kd, trial.tracking_time_s, factor,

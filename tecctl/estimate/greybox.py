@@ -11,13 +11,16 @@ Choices, and why:
   on ``sim`` the driver puts the module in the steady state that the holding current keeps at the
   run's ``initial_tc`` (:meth:`SimDriver.start_run`), or, where no current within
   :data:`~tecctl.plant.states.HOLD_BRACKET_A` holds it, the
-  hidden nodes at rest (I = 0) around a pinned cold side; a board held at its start by its own
-  loop is in the first state too. Each simulated run therefore starts with ``Tc`` = the first
+  hidden nodes at rest (I = 0) around a pinned cold side. Such a run (the log says so per run,
+  ``SweepLog.run_starts``) starts with ``Tc`` = the first
   measured ``Tc`` and ``Tm``, ``Th`` of that settled state *under the candidate parameters*
   (:func:`tecctl.plant.states.start_hidden`, a batched Newton solve of the three balances for
-  (I, Tm, Th) with ``Tc`` pinned). No per-run
-  initial states are estimated. (Assuming rest everywhere instead costs ~80 mK of free-run
-  validation error on the paper preset's calibration sweep: runs start up to 15 K from ambient.)
+  (I, Tm, Th) with ``Tc`` pinned). A board's run starts where the run before left the module:
+  its free run is warmed up over the runs before it (:mod:`tecctl.estimate.segments`), so its
+  hidden nodes start where the candidate model says they were. No per-run initial states are
+  estimated. (Assuming rest everywhere instead costs ~80 mK of free-run validation error on the
+  paper preset's calibration sweep: runs start up to 15 K from ambient; assuming a board's runs
+  settled cost 16–20 mK of the true plant's own free run in tests/test_run_start_state.py.)
 * **Speed.** All runs (or budget segments) are simulated at once as padded numpy arrays; the
   finite-difference Jacobian is simulated as one more batch axis (parameters x runs), so one
   Jacobian costs about one simulation. Integration runs at the sample period with
@@ -87,7 +90,7 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
              holdout_fraction: float = 0.2, prior: PlantParams | str | None = None,
              noise_k: float = 0.002, prior_sigma: float = 1.0, max_nfev: int = 40,
              substeps: int | None = None, progress: Progress | None = None,
-             quick: bool = False) -> GreyBoxResult:
+             quick: bool = False, budget_s: float | None = None) -> GreyBoxResult:
     """Identify a model of the module behind ``log`` by a structure and multi-start search
     (:func:`tecctl.estimate.search.search`): nothing here reads the log's ``preset``.
 
@@ -102,10 +105,13 @@ def identify(log: SweepLog, budget: float | None = None, seed: int = 0,
     :param max_nfev: evaluations of each refined fit (the screening uses a fraction).
     :param progress: ``progress(stage, fraction)`` callback.
     :param quick: the narrow candidates only (see :func:`tecctl.estimate.search.search`).
+    :param budget_s: fit on the training runs' samples within this many seconds of the sweep's
+        start (a time budget, ``tecctl fit --budget 120s``; ``budget`` must then be None).
     """
     from tecctl.estimate.search import search
 
     extra = None if prior is None else (get_preset(prior) if isinstance(prior, str) else prior)
     return search(log, budget=budget, seed=seed, holdout_fraction=holdout_fraction,
                   extra_start=extra, noise_k=noise_k, prior_sigma=prior_sigma,
-                  max_nfev=max_nfev, substeps=substeps, progress=progress, quick=quick)
+                  max_nfev=max_nfev, substeps=substeps, progress=progress, quick=quick,
+                  budget_s=budget_s)

@@ -17,6 +17,7 @@ from tecctl.estimate.greybox_analysis import (
     LIN_PARAMS,
 )
 from tecctl.estimate.segments import Batch, Segment, make_batch
+from tecctl.log.loader import RunTiming
 from tecctl.plant.freerun import simulate_batch
 from tecctl.plant.params import PlantParams
 from tecctl.plant.statemodel import (
@@ -172,11 +173,13 @@ class GreyBoxProblem:
 
 
 def free_run_rmse_mk(p: PlantParams, runs: list[dict[str, np.ndarray]], indices: list[int],
-                     dt: float, substeps: int) -> dict[str, float]:
-    """Free-run RMSE (mK) of the model over whole runs, against measured (and true) Tc."""
+                     dt: float, substeps: int, starts: list[RunTiming] | None = None
+                     ) -> dict[str, float]:
+    """Free-run RMSE (mK) of the model over whole runs, against measured (and true) Tc
+    (``starts``: :func:`tecctl.estimate.segments.make_batch`)."""
     if not indices:
         return {"measured": float("nan")}
-    batch = make_batch(runs, [Segment(k, len(runs[k]["t_s"])) for k in indices])
+    batch = make_batch(runs, [Segment(k, len(runs[k]["t_s"])) for k in indices], starts)
     sim = simulate_batch(p, batch.tc0, batch.current, dt, substeps)
     m = batch.mask
     out = {"measured": float(1e3 * np.sqrt(np.mean((sim[m] - batch.meas[m]) ** 2)))}

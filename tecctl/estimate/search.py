@@ -356,7 +356,8 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
            holdout_fraction: float = 0.2, extra_start: PlantParams | None = None,
            noise_k: float = 0.002, prior_sigma: float = 1.0, max_nfev: int = 40,
            substeps: int | None = None, screen_nfev: int = 4, n_refine: int = 2,
-           progress: Progress | None = None, quick: bool = False) -> GreyBoxResult:
+           progress: Progress | None = None, quick: bool = False,
+           budget_s: float | None = None) -> GreyBoxResult:
     """The structure and multi-start search (module docstring). ``substeps`` is accepted for
     the old signature and ignored: each candidate chooses its own from its time constants.
 
@@ -371,11 +372,12 @@ def search(log: SweepLog, budget: float | None = None, seed: int = 0,
             progress(stage, float(min(1.0, max(0.0, frac))))
 
     dt = log.period
-    runs = log.runs()
-    segments, holdout = select_segments(runs, budget, seed, holdout_fraction, period=dt)
-    val_batch = (make_batch(runs, [Segment(k, len(runs[k]["t_s"])) for k in holdout])
+    runs, run_starts = log.runs(), log.run_starts()
+    segments, holdout = select_segments(runs, budget, seed, holdout_fraction, period=dt,
+                                        budget_s=budget_s)
+    val_batch = (make_batch(runs, [Segment(k, len(runs[k]["t_s"])) for k in holdout], run_starts)
                  if holdout else None)
-    data = Data(runs=runs, batch=make_batch(runs, segments), holdout=holdout, val_batch=val_batch,
+    data = Data(runs=runs, batch=make_batch(runs, segments, run_starts), holdout=holdout, val_batch=val_batch,
                 dt=dt, noise_k=noise_k, segments=segments)
     timing: dict[str, float] = {}
     t_stage = time.perf_counter()

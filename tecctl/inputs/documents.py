@@ -114,6 +114,23 @@ class GenerateDoc(Doc):
         return self
 
 
+class DesignDoc(Doc):
+    """``[design]``: a profile designed per module from a probe (:mod:`tecctl.design`)."""
+
+    duration: Number(ge=1.0, le=MAX_DURATION_S) = 120.0  # type: ignore[valid-type]
+    run_s: Number(ge=5.0, le=3600.0) = 30.0  # type: ignore[valid-type]
+    operating_points: NumberList(ge=T_LO, le=T_HI) = (25.0, 27.0, 24.0, 26.0)  # type: ignore[valid-type]
+    window_k: Number(gt=0.0, le=50.0) = 1.5  # type: ignore[valid-type]
+    window_fraction: Number(gt=0.0, le=1.0) = 0.6  # type: ignore[valid-type]
+    limit_fraction: Number(gt=0.0, le=1.0) = 0.95  # type: ignore[valid-type]
+
+    @model_validator(mode="after")
+    def _some_points(self) -> DesignDoc:
+        if not 1 <= len(self.operating_points) <= 100:
+            raise ValueError("operating_points must name 1 to 100 temperatures")
+        return self
+
+
 class ProfileDoc(Doc):
     """An excitation profile (:mod:`tecctl.profiles`)."""
 
@@ -124,11 +141,16 @@ class ProfileDoc(Doc):
     seed: Seed = 0  # type: ignore[valid-type]
     runs: list[RunDoc] | None = None
     generate: GenerateDoc | None = None
+    design: DesignDoc | None = None
 
     @model_validator(mode="after")
     def _runs_or_generate(self) -> ProfileDoc:
+        if self.design is not None:
+            if self.generate is not None or self.runs is not None:
+                raise ValueError("a designed profile ([design]) has no [[runs]] or [generate]")
+            return self
         if self.generate is None and self.runs is None:
-            raise ValueError("a profile needs [[runs]] or a [generate] table")
+            raise ValueError("a profile needs [[runs]] or a [generate] table (or a [design] one)")
         if self.generate is None and self.runs is not None:
             if not self.runs:
                 raise ValueError("profile has no runs")
@@ -155,6 +177,12 @@ class DisturbanceDoc(Doc):
     amplitude: Number(ge=-1000.0, le=1000.0)  # type: ignore[valid-type]
 
 
+class AgingDoc(Doc):
+    """A long hold's fast-forwarded aging: operating hours the module ages per simulated second."""
+
+    hours_per_s: Number(gt=0.0, le=1e6)  # type: ignore[valid-type]
+
+
 Setpoint = Window(ordered=False, ge=0.0, le=MAX_DURATION_S)  # [t s, °C]: the °C checked below
 
 
@@ -167,6 +195,7 @@ class ScenarioDoc(Doc):
     initial_tc: Temperature | None = None  # type: ignore[valid-type]
     setpoints: list[list[Any]]
     disturbances: list[DisturbanceDoc] = Field(default_factory=list)
+    aging: AgingDoc | None = None
 
     @model_validator(mode="after")
     def _setpoints(self) -> ScenarioDoc:
@@ -315,6 +344,7 @@ class GainsDoc(Doc):
     searched: GainsDoc | None = None
     prefilter_s: Number(gt=0.0, le=1e6) | None = None  # type: ignore[valid-type]
     schedule: ScheduleDoc | None = None
+    period_s: Number(gt=0.0, le=1.0) = 0.01  # type: ignore[valid-type]
 
 
 # ---------------------------------------------------------------------- files tecctl writes
@@ -339,3 +369,24 @@ class ModelMetaDoc(WrittenDoc):
     variant: Text | None = None
     module: Text | None = None
     greybox: dict[str, Any] | None = None
+
+
+# ------------------------------------------------------------------------------ station file
+class StationLimitsDoc(Doc):
+    current: Number(gt=0.0, le=100.0) | None = None  # type: ignore[valid-type]  # A
+    window: Window(ge=T_LO, le=T_HI) | None = None  # type: ignore[valid-type]  # [Tc min, max] °C
+
+
+class StationDoc(Doc):
+    """A station file (``tecctl-station.toml``, ``--station-file``): what one bench always uses,
+    so its command lines need not repeat it (:mod:`tecctl.station`)."""
+
+    station: Name | None = None  # the record's station name
+    driver: Name | None = None
+    port: Name | None = None  # a device or a pyserial URL
+    baud: Integer(ge=50, le=10_000_000) | None = None  # type: ignore[valid-type]
+    address: Integer(ge=0, le=255) | None = None  # type: ignore[valid-type]
+    polarity: OneOf(("normal", "reversed")) | None = None  # type: ignore[valid-type]
+    limits: StationLimitsDoc = StationLimitsDoc()
+    profile: Name | None = None  # excite's --profile: a name or a TOML path
+    spec: Name | None = None  # accept's --accept: a name or a TOML path

@@ -51,6 +51,15 @@ class ThreeNodeModule(ThreeNodePlant):
     def describe(self) -> dict[str, Any]:
         return self.params.to_dict()
 
+    def set_parameters(self, params: PlantParams) -> None:
+        """Carry on from the present state with new parameters (an aging module,
+        :mod:`tecctl.plant.aging`); the live heat load and ambient are left as they are."""
+        from tecctl.plant.dynamics import make_rhs, make_stepper
+
+        self.params = params
+        self._step = make_stepper(params, self.dt)
+        self._rhs = make_rhs(params)
+
     def snapshot(self) -> tuple[PlantState, float, float, float]:
         # PlantState is replaced, never mutated, by step(), so holding it is a copy
         return (self.state, self.time, self.q_laser, self.t_amb)

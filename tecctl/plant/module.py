@@ -10,7 +10,7 @@ module is constructed from a preset name (tecctl's three-node presets or a forei
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from tecctl.errors import ConfigError
 from tecctl.plant.factory import make_plant
 from tecctl.plant.params import PlantParams, module_seed
 from tecctl.plant.protocol import ModulePlant
+
+if TYPE_CHECKING:
+    from tecctl.plant.aging import Aging
 
 
 class SimulatedModule:
@@ -30,15 +33,29 @@ class SimulatedModule:
     :param t0: the timeline's start (s, on the caller's clock).
     :param sensor_offset_k: a fixed error (K) on every object reading (the ``sensor-offset``
         defect; the plant and its truth are untouched).
+    :param aging: how the module ages (:mod:`tecctl.plant.aging`); None: it does not.
+    :param hours: its operating hours at the start (the plant is built aged to them).
     """
 
     def __init__(self, plant: ModulePlant, *, noise_k: float | None = None, seed: int = 0,
                  serial: str | None = None, t0: float = 0.0,
-                 sensor_offset_k: float = 0.0) -> None:
+                 sensor_offset_k: float = 0.0, aging: Aging | None = None,
+                 hours: float = 0.0) -> None:
         self.plant = plant
         self.sensor_offset_k = sensor_offset_k
+        self.aging = aging
         #: tecctl's three-node parameters; None for a foreign family, which has none
         self.params: PlantParams | None = getattr(plant, "params", None)
+        #: the module as built (un-aged): what every aged parameter set is computed from
+        self._fresh: Any = getattr(plant, "params", None) or getattr(plant, "network", None)
+        self._fresh_q = float(plant.q_laser)
+        self.hours = 0.0
+        #: the hours at which the present heat-load baseline was set (see :meth:`set_heat_load`)
+        self._anchor_h = 0.0
+        if aging is not None:
+            if self._fresh is None:
+                raise ConfigError("aging needs a three-node or foreign-network plant")
+            self.fast_forward(hours)
         self.noise_k = plant.noise_k if noise_k is None else noise_k
         self._rng = np.random.default_rng([seed, module_seed(serial or "")])
         self.t_plant = t0
@@ -92,7 +109,41 @@ class SimulatedModule:
         return float(self.plant.terminal_voltage(current))
 
     def set_heat_load(self, watts: float) -> None:
-        self.plant.q_laser = watts
+        """Set the laser heat load to ``watts`` as of the last :meth:`fast_forward` (or settle);
+        the load the laser has gained by aging since then is added on top, so a run that reads the
+        load once and sets ``base + disturbance`` every cycle keeps drifting with the hours."""
+        self.plant.q_laser = watts + self._aged_q(self.hours) - self._aged_q(self._anchor_h)
+
+    def _aged_q(self, hours: float) -> float:
+        return 0.0 if self.aging is None else self._fresh_q * (self.aging.laser.factor(hours) - 1)
+
+    def set_operating_hours(self, hours: float) -> None:
+        """Age the module to ``hours`` while it runs: its state is kept, its parameters become
+        those of :func:`tecctl.plant.aging.age_params` / ``age_network`` at ``hours`` (no-op
+        without aging)."""
+        if self.aging is None or hours == self.hours:
+            return
+        from tecctl.plant.aging import age_network, age_params
+
+        new: Any
+        if hasattr(self.plant, "params"):
+            new = age_params(self._fresh, self.aging, hours)
+        else:
+            new = age_network(self._fresh, self.aging, hours)
+        self.plant.set_parameters(new)  # type: ignore[attr-defined]
+        self.plant.q_laser = float(self.plant.q_laser) + self._aged_q(hours) - self._aged_q(
+            self.hours)
+        self.hours = float(hours)
+        if self.params is not None:
+            self.params = self.plant.params  # type: ignore[attr-defined]
+
+    def fast_forward(self, hours: float) -> None:
+        """Jump the module to ``hours`` operating hours (between runs: the heat-load baseline
+        a later run reads is the aged one)."""
+        if not hours >= 0:
+            raise ConfigError(f"operating hours must be >= 0, got {hours}")
+        self.set_operating_hours(hours)
+        self._anchor_h = self.hours
 
     def set_ambient(self, t_amb: float) -> None:
         self.plant.t_amb = t_amb
@@ -100,7 +151,8 @@ class SimulatedModule:
     def settle_at(self, tc: float) -> float:
         """Put the module in the steady state that holds the measured node at ``tc`` °C (under
         the present heat load and ambient); returns the holding current (A). ``ValueError`` where
-        no current holds it."""
+        no current holds it. (A run starts here: the heat load it reads is the baseline from now.)"""
+        self._anchor_h = self.hours
         try:
             return float(self.plant.settle(tc))
         except RuntimeError as exc:
@@ -116,19 +168,23 @@ class SimulatedModule:
 
 def build_module(preset: str | PlantParams, serial: str | None, *, spread: float = 0.10,
                  dt: float = 0.01, noise_k: float | None = None, seed: int = 0,
-                 t0: float = 0.0, defect: str | None = None) -> SimulatedModule:
+                 t0: float = 0.0, defect: str | None = None, aging: str | Aging | None = None,
+                 hours: float = 0.0) -> SimulatedModule:
     """The simulated module ``serial`` of ``preset`` (a three-node preset or foreign family name,
     or explicit parameters; serial None: the nominal plant) — the one plant construction behind
     the ``sim`` driver and the emulated boards. ``defect`` breaks it on purpose
-    (:mod:`tecctl.plant.defects`). An unknown preset or defect is a
-    :class:`~tecctl.errors.ConfigError`."""
+    (:mod:`tecctl.plant.defects`); ``aging`` ages it (:mod:`tecctl.plant.aging`, a profile name
+    or an :class:`~tecctl.plant.aging.Aging`) from ``hours`` operating hours on. An unknown
+    preset, defect or aging profile is a :class:`~tecctl.errors.ConfigError`."""
+    from tecctl.plant.aging import get_aging
     from tecctl.plant.defects import SENSOR_DEFECTS, sensor_offset_k
 
     try:
         offset = sensor_offset_k(defect)
+        profile = get_aging(aging)
         plant = make_plant(preset, serial, spread, dt,
                            defect=None if defect in SENSOR_DEFECTS else defect)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     return SimulatedModule(plant, noise_k=noise_k, seed=seed, serial=serial, t0=t0,
-                           sensor_offset_k=offset)
+                           sensor_offset_k=offset, aging=profile, hours=hours)

@@ -19,8 +19,7 @@ from tecctl.surrogate.features import (
     COLUMNS,
     DECIMATE,
     Dataset,
-    parse_budget,
-    select_budget,
+    budget_rows,
     train_val_split,
 )
 from tecctl.surrogate.metrics import r2_score, regression_metrics
@@ -185,8 +184,8 @@ def fit_efficient(ds: Dataset, variant: str = DEFAULT_VARIANT, budget: str | int
         raise ConfigError(f"the {variant} model is built on the lagged inputs; --no-lags applies "
                           "to the paper's variants only")
     pool, val = train_val_split(ds.n)
-    n_budget = parse_budget(budget, len(pool))
-    bud = select_budget(pool, n_budget, seed)
+    bud = budget_rows(ds, pool, budget, seed)  # a fraction, a count or a sweep time
+    n_budget = len(bud)
     t0 = time.perf_counter()
     cols_b = {k: v[bud] for k, v in ds.cols.items()}
     lag_s = ds.step_s * ds.lag_steps

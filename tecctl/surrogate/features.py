@@ -28,8 +28,10 @@ Pipeline, run by run (nothing ever crosses a run boundary):
    the engineered variants, the instantaneous u·T, u², T − Ta.
 
 The split is fixed: a seeded (``SPLIT_SEED``) shuffle of all rows, 20 % validation, 80 % training
-pool. A *budget* is a fraction (``"3%"``) or a count (``"293"``) of the training pool; a fit
-draws its budget rows from the pool with its own seed and carves its early-stopping *monitor*
+pool. A *budget* is a fraction (``"3%"``) or a count (``"293"``) of the training pool, or a sweep
+time (``"120s"``, ``"2min"``): the pool rows whose samples were all taken within that long from
+the start of the sweep, i.e. what a sweep stopped then would have given (:func:`budget_rows`). A
+fit draws a fraction or count budget from the pool with its own seed and carves its early-stopping *monitor*
 rows out of the budget (:func:`monitor_split`), so the validation rows are never seen by a fit.
 """
 
@@ -111,6 +113,9 @@ class Dataset:
     step_s: float  # decimated sample period (h)
     lag_steps: int
     source: dict[str, Any] = field(default_factory=dict)
+    #: (n,) s from the start of the sweep until the last sample each row needs (the stencil's
+    #: T(k+1)) has been taken and held for its period: a sweep that long has the row
+    t_sweep: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -166,11 +171,14 @@ def build_dataset(log: Any, decimate: int = DECIMATE, lag_s: float = LAG_S,
         raise ConfigError(f"lag {lag_s:g} s is not a multiple of the decimated period {step:g} s "
                           f"(log period {period:g} s × {decimate})")
     need = 2 * lag_steps  # first usable row index within a decimated run
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*COLUMNS, "y", "y_true", "run")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in (*COLUMNS, "y", "y_true", "run",
+                                                          "t_sweep")}
     truth = log.has_truth
+    run_start = 0.0  # s from the sweep's start to this run's (runs follow each other)
     for r in log.runs():
         tc = r["tc_c"][::decimate]
         n = len(tc)
+        offset, run_start = run_start, run_start + len(r["t_s"]) * period
         if n < need + 2:
             continue
         k = np.arange(need, n - 1)
@@ -188,6 +196,7 @@ def build_dataset(log: Any, decimate: int = DECIMATE, lag_s: float = LAG_S,
         if truth:
             parts["y_true"].append(np.gradient(r["sim_tc_c"][::decimate], step)[k])
         parts["run"].append(r["run"][::decimate][k].astype(int))
+        parts["t_sweep"].append(offset + (k + 1) * step + period)
     if not parts["y"]:
         raise LogError(f"{log.path}: no run is long enough for lagged features "
                        f"(need {(need + 2) * decimate} samples per run)")
@@ -204,7 +213,7 @@ def build_dataset(log: Any, decimate: int = DECIMATE, lag_s: float = LAG_S,
               "samples_csv_sha256": csv_sha, "log_samples": log.n_samples, "u_mode": u_mode}
     return Dataset(cols={k: cat[k] for k in COLUMNS}, y=cat["y"], y_true=y_true,
                    run=cat["run"], t_amb=log_t_amb(log.meta), step_s=step, lag_steps=lag_steps,
-                   source=source)
+                   source=source, t_sweep=cat["t_sweep"])
 
 
 # ---- splits and budgets ------------------------------------------------------------------------
@@ -219,18 +228,40 @@ def train_val_split(n: int, seed: int = SPLIT_SEED, val_fraction: float = VAL_FR
 
 _PCT = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*%\s*$")
 _INT = re.compile(r"^\s*([0-9]+)\s*$")
+_TIME = re.compile(r"^\s*([0-9]*\.?[0-9]+)\s*(s|min|h)\s*$")
+_TIME_UNITS = {"s": 1.0, "min": 60.0, "h": 3600.0}
 
 
-def parse_budget(spec: str | int | float, pool: int) -> int:
+def parse_time_budget(spec: str | int | float) -> float | None:
+    """The seconds of a sweep-time budget (``"120s"``, ``"2min"``, ``"1h"``), or None when
+    ``spec`` is not one (a fraction or a count). :class:`ConfigError` for a zero time."""
+    m = _TIME.match(str(spec))
+    if m is None:
+        return None
+    seconds = float(m.group(1)) * _TIME_UNITS[m.group(2)]
+    if not seconds > 0:
+        raise ConfigError(f"budget {str(spec).strip()} must be a positive sweep time")
+    return seconds
+
+
+def parse_budget(spec: str | int | float, pool: int, pool_times: np.ndarray | None = None
+                 ) -> int:
     """Rows a budget gives out of a training pool of ``pool`` rows.
 
     ``"3%"`` is a fraction of the pool (rounded, as the paper's 3 % of 9767 = 293); ``"293"`` (or
-    an int) is a count. ``"100%"`` is the whole pool. Raises :class:`ConfigError` when the budget
-    is malformed, exceeds the pool, or is below :data:`MIN_BUDGET`.
+    an int) is a count. ``"100%"`` is the whole pool. ``"120s"`` is a sweep time: the pool rows
+    whose ``pool_times`` (:attr:`Dataset.t_sweep` of the pool, (pool,)) are within it. Raises
+    :class:`ConfigError` when the budget is malformed, exceeds the pool, or is below
+    :data:`MIN_BUDGET`.
     """
     s = str(spec)
     m = _PCT.match(s)
-    if m:
+    seconds = parse_time_budget(s)
+    if seconds is not None:
+        if pool_times is None:
+            raise ConfigError(f"budget {s.strip()}: this sweep has no sample times to budget by")
+        n = int(np.count_nonzero(np.asarray(pool_times) <= seconds))
+    elif m:
         pct = float(m.group(1))
         if not 0.0 < pct <= 100.0:
             raise ConfigError(f"budget {s.strip()} must be in (0 %, 100 %]")
@@ -240,7 +271,8 @@ def parse_budget(spec: str | int | float, pool: int) -> int:
         if n > pool:
             raise ConfigError(f"budget {n} samples exceeds the training pool of {pool}")
     else:
-        raise ConfigError(f"budget {s!r} is neither a percentage (3%) nor a sample count (293)")
+        raise ConfigError(f"budget {s!r} is neither a percentage (3%), a sample count (293) nor "
+                          "a sweep time (120s, 2min)")
     if n < MIN_BUDGET:
         raise ConfigError(f"budget {s.strip()} gives {n} samples, too few to train on: need at "
                           f"least {MIN_BUDGET} (the training pool has {pool})")
@@ -253,6 +285,19 @@ def select_budget(pool_idx: np.ndarray, n: int, seed: int) -> np.ndarray:
         return np.sort(pool_idx)
     rng = np.random.default_rng([seed, 1])
     return np.sort(rng.choice(pool_idx, size=n, replace=False))
+
+
+def budget_rows(ds: Dataset, pool_idx: np.ndarray, spec: str | int | float, seed: int
+                ) -> np.ndarray:
+    """The rows (sorted) a budget gives out of the training pool ``pool_idx``: a fraction or a
+    count drawn with ``seed`` (:func:`select_budget`), or every pool row within a sweep time."""
+    seconds = parse_time_budget(spec)
+    if seconds is None:
+        return select_budget(pool_idx, parse_budget(spec, len(pool_idx)), seed)
+    times = None if ds.t_sweep is None else ds.t_sweep[pool_idx]
+    parse_budget(spec, len(pool_idx), times)  # refuses one that gives too few rows
+    assert times is not None
+    return np.sort(pool_idx[times <= seconds])
 
 
 def monitor_split(budget_idx: np.ndarray, seed: int, fraction: float = MONITOR_FRACTION

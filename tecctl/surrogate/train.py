@@ -35,10 +35,9 @@ from tecctl.surrogate.features import (
     DECIMATE,
     Dataset,
     Normaliser,
+    budget_rows,
     feature_names,
     monitor_split,
-    parse_budget,
-    select_budget,
     train_val_split,
 )
 from tecctl.surrogate.metrics import r2_score, regression_metrics
@@ -211,8 +210,8 @@ def fit_surrogate(ds: Dataset, variant: str = "pinn", budget: str | int = "100%"
         torch.set_num_threads(int(threads))
     names = feature_names(variant, lags)
     pool, val = train_val_split(ds.n)
-    n_budget = parse_budget(budget, len(pool))
-    bud = select_budget(pool, n_budget, seed)
+    bud = budget_rows(ds, pool, budget, seed)  # a fraction, a count or a sweep time
+    n_budget = len(bud)
     fit_idx, mon_idx = monitor_split(bud, seed)
     t0 = time.perf_counter()
 

@@ -396,6 +396,15 @@ class ForeignPlant:
         self._delay.clear()
         self._delay.extend(delay)
 
+    def set_parameters(self, network: Network) -> None:
+        """Carry on from the present state with ``network``'s coefficients (an aging module,
+        :mod:`tecctl.plant.aging`: same nodes and sensor, so the state and delay line still fit;
+        the substeps stay those chosen for the module as built, which aging only slows)."""
+        if network.n != self.network.n or network.sensor != self.network.sensor:
+            raise ValueError("set_parameters: the network's nodes and sensor must not change")
+        self.network = network
+        self._rhs = make_rhs(network)
+
     def describe(self) -> dict[str, Any]:
         return {**self.network.to_dict(), "integration_substeps": self.substeps,
                 "time_constants_s": [round(float(t), 4) for t in time_constants(self.network)]}
