@@ -3,6 +3,12 @@
     python benchmarks/drift_tuning.py --workers 2                 # SN0101 per family
     python benchmarks/drift_tuning.py --modules SN0101 --families paper --out /tmp/dt
     python benchmarks/drift_tuning.py --report-only
+    python benchmarks/drift_tuning.py --fast --out /tmp/dt      # paper SN0101, one drift, short
+
+``--fast`` (the test suite's smoke run): the adaptation bench's own ``--fast`` stages (its short
+sweep and hold) on ``paper`` only, one fresh hold beside the baseline (:data:`FAST_FRESH_SEEDS`)
+and its fast trajectories only; the report to ``OUT/drift_tuning.md`` unless ``--report`` says
+otherwise.
 
 ``benchmarks/adaptation.py`` evaluates the monitor (tecctl/estimate/drift.py) on SN0001…; its
 constants (:data:`~tecctl.estimate.drift.BIAS_LIMIT`, ``PERSIST``, ``SETTLE_S``, ``SKIP_S``) are
@@ -40,6 +46,7 @@ import robustness as rob
 MODULES = "SN0101"
 #: fresh holds per module beyond the baseline's (noise seeds 1..)
 FRESH_SEEDS = (1, 2)
+FAST_FRESH_SEEDS = (1,)
 #: the candidate rules replayed: (bias limit K/s, persist windows, settle s, skip s)
 LIMITS = (4e-3, 6e-3, 8e-3)
 PERSISTS = (1, 2)
@@ -49,16 +56,24 @@ SKIPS = (0.0, 120.0)
 MEDIANS = (False, True)
 
 
-def run_module(family: str, module: str, out: Path) -> None:
+def fresh_seeds(fast: bool) -> tuple[int, ...]:
+    return FAST_FRESH_SEEDS if fast else FRESH_SEEDS
+
+
+def trajectories(fast: bool) -> tuple[str, ...]:
+    return tuple(bench.FAST_TRAJECTORIES if fast else bench.TRAJECTORIES)
+
+
+def run_module(family: str, module: str, out: Path, fast: bool = False) -> None:
     """The holds of one module (skipping what the cache holds)."""
     from tecctl.estimate.drift import DriftBaseline
 
     runs = out / "runs"
-    prepared = bench.prepare(family, module, out, False, {})
+    prepared = bench.prepare(family, module, out, fast, {})
     if prepared is None:
         return
     res, fitted = prepared
-    hold = bench.hold_scenario(False)
+    hold = bench.hold_scenario(fast)
 
     def stage(name: str, make: Any) -> dict[str, Any]:
         p = runs / f"{rob.key(family, module, name)}.json"
@@ -73,12 +88,12 @@ def run_module(family: str, module: str, out: Path) -> None:
         monitor_model=fitted, keep_rows=True))
     base_doc = (base_row.get("drift") or {}).get("baseline")
     baseline = DriftBaseline.from_dict(base_doc) if base_doc else None
-    for seed in FRESH_SEEDS:
+    for seed in fresh_seeds(fast):
         stage(f"fresh-hold-{seed}", lambda seed=seed: bench.run(
             bench.ADAPTIVE, res, hold, family, module, aging=None, hours=0.0, seed=seed,
             adapt=True, monitor_model=fitted, baseline=baseline, keep_rows=True))
     degrees = sorted({float(sp) for _, sp in hold.setpoints})
-    for traj in bench.TRAJECTORIES:
+    for traj in trajectories(fast):
         stage(f"aged-hold-{traj}", lambda traj=traj: {
             **bench.run(bench.ADAPTIVE, res, hold, family, module, aging=traj, hours=0.0,
                         adapt=True, monitor_model=fitted, baseline=baseline, keep_rows=True),
@@ -102,11 +117,11 @@ def replay(model: Any, base_rows: np.ndarray, rows: np.ndarray, hours_per_s: flo
     return mon
 
 
-def due_of(family: str, module: str, model: Any, stage: str, d: dict[str, Any]
-           ) -> tuple[float, float]:
+def due_of(family: str, module: str, model: Any, stage: str, d: dict[str, Any],
+           fast: bool = False) -> tuple[float, float]:
     """(first, due): an aged hold's crossing hours (:func:`adaptation.due_hour`), from the crossing
     per degree the stage cached (computed here for a cache that lacks it)."""
-    hold = bench.hold_scenario(False)
+    hold = bench.hold_scenario(fast)
     crossing = d.get("crossing")
     if crossing is None:
         degrees = sorted({float(sp) for _, sp in hold.setpoints})
@@ -115,12 +130,13 @@ def due_of(family: str, module: str, model: Any, stage: str, d: dict[str, Any]
     return bench.due_hour(hold, crossing["by_degree"])
 
 
-def evaluate(out: Path, families: list[str], modules: list[str]) -> list[dict[str, Any]]:
+def evaluate(out: Path, families: list[str], modules: list[str], fast: bool = False
+             ) -> list[dict[str, Any]]:
     """Every candidate rule's figures over the cached holds."""
     from tecctl.control.watch import load_closed_form
     from tecctl.estimate.drift import WINDOW_S
 
-    hours_per_s = bench.hold_scenario(False).aging_hours_per_s
+    hours_per_s = bench.hold_scenario(fast).aging_hours_per_s
     data = bench.load(out)
     holds = []
     for fam in families:
@@ -131,7 +147,7 @@ def evaluate(out: Path, families: list[str], modules: list[str]) -> list[dict[st
             model = load_closed_form(out / "work" / fam / mod / "model")
             holds.append((fam, mod, model, np.asarray(base["drift"]["rows"]),
                           {k[2]: v for k, v in data.items() if k[:2] == (fam, mod)}))
-    due = {(fam, mod, name): due_of(fam, mod, model, name, d)
+    due = {(fam, mod, name): due_of(fam, mod, model, name, d, fast)
            for fam, mod, model, _, stages in holds for name, d in stages.items()
            if name.startswith("aged-hold-")}
     # the window figures depend on (settle, skip) only: one replay each, then every (limit,
@@ -204,17 +220,18 @@ def write_report(out: Path, report: Path, families: list[str], modules: list[str
                  meta: dict[str, Any]) -> None:
     from tecctl.estimate import drift as D
 
-    res = evaluate(out, families, modules)
+    fast = bool(meta.get("fast"))
+    res = evaluate(out, families, modules, fast)
     L = ["# Drift monitor constants, chosen on other serials (issue 19)", ""]
     L.append(f"Generated by `{meta['command']}` on {meta['date']}; it took {meta['wall']} wall. "
              f"Cache: `{out}/runs/*.json`. Families {', '.join(families)}; modules "
              f"{', '.join(modules)} (none of them evaluated by benchmarks/adaptation.py, which "
              "uses SN0001…). Per module: a fresh baseline hold (seed 0), fresh holds with seeds "
-             f"{', '.join(map(str, FRESH_SEEDS))}, one aged hold per trajectory "
-             f"({', '.join(bench.TRAJECTORIES)}), the adaptation bench's hold and controller. "
+             f"{', '.join(map(str, fresh_seeds(fast)))}, one aged hold per trajectory "
+             f"({', '.join(trajectories(fast))}), the adaptation bench's hold and controller. "
              "Every rule below is the monitor replayed on the same rows.")
-    expected = ["baseline-hold", *(f"fresh-hold-{k}" for k in FRESH_SEEDS),
-                *(f"aged-hold-{t}" for t in bench.TRAJECTORIES)]
+    expected = ["baseline-hold", *(f"fresh-hold-{k}" for k in fresh_seeds(fast)),
+                *(f"aged-hold-{t}" for t in trajectories(fast))]
     cached = bench.load(out)
     missing = [f"{f} {m} {st}" for f in families for m in modules for st in expected
                if (f, m, st) not in cached]
@@ -257,7 +274,7 @@ def write_report(out: Path, report: Path, families: list[str], modules: list[str
     L.append("|---|---|---|---|---|---|")
     from tecctl.control.watch import load_closed_form
 
-    hours_per_s = bench.hold_scenario(False).aging_hours_per_s
+    hours_per_s = bench.hold_scenario(fast).aging_hours_per_s
     data = bench.load(out)
     rule = {"limit": D.BIAS_LIMIT, "persist": D.PERSIST, "settle": D.SETTLE_S, "skip": D.SKIP_S,
             "median": True}
@@ -273,7 +290,7 @@ def write_report(out: Path, report: Path, families: list[str], modules: list[str
                     continue
                 mon = replay(model, np.asarray(base["drift"]["rows"]), np.asarray(rows),
                              hours_per_s, rule)
-                cross = (due_of(fam, mod, model, name, d)[1] if name.startswith("aged-hold-")
+                cross = (due_of(fam, mod, model, name, d, fast)[1] if name.startswith("aged-hold-")
                          else None)
                 ws = ", ".join("·" if not math.isfinite(w.held_bias) else
                                f"{1e3 * w.held_bias:+.1f}" for w in mon.windows)
@@ -289,13 +306,20 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/drift-tuning"))
     ap.add_argument("--report", type=Path, default=None,
-                    help="default benchmarks/reports/drift_tuning.md")
-    ap.add_argument("--families", default=",".join(bench.FAMILIES))
+                    help="default benchmarks/reports/drift_tuning.md (--fast: "
+                         "OUT/drift_tuning.md)")
+    ap.add_argument("--fast", action="store_true",
+                    help="paper only, the adaptation bench's --fast sweep and hold, one fresh "
+                         "hold and one drift (the test suite's smoke run)")
+    ap.add_argument("--families", default=None,
+                    help=f"default {','.join(bench.FAMILIES)} (--fast: "
+                         f"{','.join(bench.FAST_FAMILIES)})")
     ap.add_argument("--modules", default=MODULES, help="serials (comma-separated) or a count")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--report-only", action="store_true")
     a = ap.parse_args(argv)
-    families = a.families.split(",")
+    families = (a.families or ",".join(bench.FAST_FAMILIES if a.fast else bench.FAMILIES)
+                ).split(",")
     unknown = [f for f in families if f not in rob.FAMILIES]
     if unknown:
         sys.exit(f"error: unknown family {', '.join(unknown)}; choose from "
@@ -309,7 +333,7 @@ def main(argv: list[str] | None = None) -> None:
     if not a.report_only:
         jobs = [(f, m) for f in families for m in modules]
         with ProcessPoolExecutor(max_workers=max(1, a.workers)) as pool:
-            futures = {pool.submit(run_module, f, m, a.out): (f, m) for f, m in jobs}
+            futures = {pool.submit(run_module, f, m, a.out, a.fast): (f, m) for f, m in jobs}
             for fut in as_completed(futures):
                 fut.result()
                 print(f"{' '.join(futures[fut])}: done", flush=True)
@@ -317,8 +341,9 @@ def main(argv: list[str] | None = None) -> None:
     cmd = "python benchmarks/drift_tuning.py" + "".join(f" {x}" for x in (argv or sys.argv[1:]))
     meta = {"command": cmd, "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
             "wall": "report only" if a.report_only else f"{wall / 60:.1f} min",
-            "load": f"{os.getloadavg()[0]:.1f}"}
-    report = a.report or Path(__file__).resolve().parent / "reports" / "drift_tuning.md"
+            "load": f"{os.getloadavg()[0]:.1f}", "fast": a.fast}
+    report = a.report or (a.out / "drift_tuning.md" if a.fast else
+                          Path(__file__).resolve().parent / "reports" / "drift_tuning.md")
     write_report(a.out, report, families, modules, meta)
     print(f"wrote {report}")
 

@@ -15,6 +15,10 @@ that period, beside the host's floor (the empty loop at the same period, in the 
 section is written to ``benchmarks/reports/realtime_io.md``.
 
     python benchmarks/realtime_io.py [--seconds 10] [--rate 100] [--only NAME ...]
+    python benchmarks/realtime_io.py --fast --report /tmp/realtime_io.md   # every case, 1 s each
+
+``--fast`` (the test suite's): every case for :data:`FAST_SECONDS` instead of ``--seconds``, the
+report to ``--report`` (default: the committed ``benchmarks/reports/realtime_io.md``).
 """
 
 from __future__ import annotations
@@ -33,6 +37,10 @@ import numpy as np
 
 from tecctl.clock import MonotonicClock
 from tecctl.driver import Limits
+
+REPORT = Path(__file__).resolve().parent / "reports" / "realtime_io.md"
+#: --fast: each loop's length (s)
+FAST_SECONDS = 1.0
 
 
 def loop(driver: Any, seconds: float, rate: float, requests_per_cycle: int) -> dict[str, Any]:
@@ -96,7 +104,13 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--fast", action="store_true",
+                    help=f"every case for {FAST_SECONDS:g} s (the test suite's smoke run)")
+    ap.add_argument("--report", type=Path, default=REPORT,
+                    help="where the report goes (default: benchmarks/reports/realtime_io.md)")
     args = ap.parse_args()
+    if args.fast:
+        args.seconds = FAST_SECONDS
     from tecctl_drivers.ascii import AsciiDriver
     from tecctl_drivers.can_driver import CanDriver
     from tecctl_drivers.mecom import MeComDriver
@@ -142,7 +156,9 @@ def main() -> None:
         results["mecom-pty-57600-control"] = control_at_57600(args.seconds)
         print("mecom-pty-57600-control", json.dumps(results["mecom-pty-57600-control"]),
               flush=True)
-        write_report(results["mecom-pty-57600-control"])
+        write_report(results["mecom-pty-57600-control"], args.report,
+                     "python benchmarks/realtime_io.py"
+                     + "".join(f" {a}" for a in sys.argv[1:]))
 
 
 def control_at_57600(seconds: float) -> dict[str, Any]:
@@ -191,12 +207,13 @@ def _control_over_pty(seconds: float, extra: list[str]) -> dict[str, Any]:
     return summary
 
 
-def write_report(r: dict[str, Any]) -> None:
+def write_report(r: dict[str, Any], path: Path, command: str) -> None:
+    """The report (whole file) at ``path``; ``command``: the invocation, as run."""
     ok = r["overrun_pct"] <= 1.0 and r["jitter_p99_over_period"] <= 0.5
-    path = Path(__file__).parent / "reports" / "realtime_io.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         "# A control loop over a 57,600-baud MeCom link\n\n"
-        "Written by `python benchmarks/realtime_io.py --only mecom-pty-57600-control`: "
+        f"Written by `{command}`: "
         "`tecctl control -c pid --period auto` over a MeCom pty emulator (its own process) "
         "that paces each reply as a 57,600-baud 8N1 line plus 1 ms board latency would; the "
         "host floor is the empty loop at the same period, in the same run.\n\n"
