@@ -159,7 +159,8 @@ def e2e_markdown(res: dict[str, object], load: float, fast: bool = False) -> str
     assert isinstance(line, dict)
     board = float(line["board_s_per_module"])
     lines += ["", "The issue's goal of <= 4 stations for 10,000 modules a day needs several "
-              "modules per station at once (its item 4, not built here): one board per station "
+              "modules per station at once (its item 4: benchmarks/station.py, reported in "
+              "station.md; not measured here): one board per station "
               f"is bounded by the sweep itself (24 x 3600 / {board:.0f} s = "
               f"{24 * 3600 / board:.0f} modules a day at most for the line flow, "
               f"{math.ceil(DAY_MODULES / (24 * 3600 / board))} stations)."]

@@ -13,6 +13,10 @@ Every cycle (10 ms):
    their spread — in a transient on a module whose parameters differ from the model's. On
    the paper preset this took the step on a ±10 % module (SN0002, model of SN0001) from 0.71 s
    to 0.17 s and the steady-state p-p from 3.1 to 1.7 mK (benchmarks/reports/baselines.md).
+   Those two constants were set while looking at SN0002, which baselines.md evaluates;
+   benchmarks/tune_estimator.py scores them on tuning modules SN1001-SN1002 (each module's model
+   on both): there the shipped point ranks 4 of 8 (cost 2 % above the best, the gap 0.02 mK of
+   steady-state error), benchmarks/reports/tune_estimator.md.
 2. **Model.** The right-hand side is linearised *along the predicted trajectory* (LTV, a
    real-time iteration): each block is cut into the segments of its constraint points (step 6)
    and, per segment j, linearised at the midpoint x̄_j of the last plan's predicted trajectory

@@ -30,7 +30,11 @@ from tecctl.control.controllers import PidController
 
 @dataclass(frozen=True)
 class SupervisorLimits:
-    """The trip rules (K, s); see the module docstring."""
+    """The trip rules (K, s); see the module docstring.
+
+    Set a priori when the supervisor was written, from the ±10 mK band, the scenarios' 2 K
+    steps and the ±1.5 A limit, and not adjusted since: no module's closed loop chose them (the
+    reports show what they cost: robustness.md's supervisor-switch notes per family)."""
 
     excursion_k: float = 0.5
     settle_allow_s: float = 60.0

@@ -58,6 +58,10 @@ from tecctl.plant.params import PlantParams
 from tecctl.plant.statemodel import StateModel, ThreeNodeModel, as_state_model
 from tecctl.plant.states import rest_hidden
 
+# the sensor's noise (shared/reference/plant.md), not a free constant; the process noises were
+# set a priori with the filters, and benchmarks/tune_estimator.py checks them on tuning modules
+# no report evaluates (benchmarks/reports/tune_estimator.md: the hybrids' q_dist within 2 % of
+# the grid's best cost)
 DEFAULT_MEAS_STD_K = 0.002
 DEFAULT_Q_TEMP_K = (1e-3, 1e-3, 1e-3)  # K/sqrt(s)
 DEFAULT_Q_DIST_W = 3e-3  # W/sqrt(s)
