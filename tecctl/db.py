@@ -576,12 +576,21 @@ class CalibrationDB:
         return self.transaction(write)
 
     def active_alert(self, serial: str) -> dict[str, Any] | None:
-        """The module's latest alert raised after its standing fit (a refit clears it), if any."""
+        """The module's latest alert raised after its standing fit (a refit clears it), if any.
+
+        "After" by the record's order, not the clock: an alert raised by a run recorded after the
+        fit (run ids grow), or without a run, one stamped no earlier than the fit's end (both
+        stamps are milliseconds: the same one is no proof the refit came later)."""
         fit = self.current_fit(serial)
-        rows = self._rows("SELECT * FROM alerts WHERE serial = ? AND raised_at > ? ORDER BY id "
-                          "DESC LIMIT 1", (serial, fit["finished_at"] if fit else ""))
+        rows = self._rows("SELECT * FROM alerts WHERE serial = ? ORDER BY id DESC LIMIT 1",
+                          (serial,))
         if not rows:
             return None
+        if fit is not None:
+            raised_by = rows[0]["run_id"]
+            if (raised_by < fit["id"] if raised_by is not None
+                    else rows[0]["raised_at"] < (fit["finished_at"] or "")):
+                return None
         rows[0]["evidence"] = json.loads(rows[0]["evidence"])
         return rows[0]
 

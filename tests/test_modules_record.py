@@ -228,3 +228,26 @@ def test_show_fits_80_columns(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
     # an entry's continuation lines are indented under it: a run's under its kind
     run_line = next(i for i, ln in enumerate(lines) if ln.startswith(f"run {first} "))
     assert lines[run_line + 1].startswith(" " * 11)
+
+
+def test_alert_in_the_same_millisecond_as_the_fit_stands(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The record's order decides whether an alert came after the standing fit, not the clock's
+    millisecond: on a fast machine the fit, the run that raises the alert and a refit can share
+    one timestamp (an alert compared by time alone then vanished)."""
+    import tecctl.db as dbmod
+
+    monkeypatch.setattr(dbmod, "now_iso", lambda: "2026-12-22T11:31:00.000+00:00")
+    with CalibrationDB(tmp_path / "c.db") as db:
+        db.record("fit", serial="SN0042", model_sha256="a" * 64, verdict="pass",
+                  acceptance={"verdict": "pass", "failed": []})
+        ctl = db.record("control", serial="SN0042", metrics={"pid": {"settling_s": 1.0}})
+        db.raise_alert("SN0042", {"reason": "drift"}, ctl)
+        alert = db.active_alert("SN0042")
+        assert alert is not None and alert["run_id"] == ctl
+        db.raise_alert("SN0042", {"reason": "no run"}, None)  # same stamp as the fit: stands
+        assert db.active_alert("SN0042")["evidence"]["reason"] == "no run"
+        db.record("fit", serial="SN0042", model_sha256="b" * 64, verdict="pass",
+                  supersede=True, acceptance={"verdict": "pass", "failed": []})
+        db.raise_alert("SN0042", {"reason": "raised by the old run"}, ctl)
+        assert db.active_alert("SN0042") is None  # a refit after the raising run clears it
