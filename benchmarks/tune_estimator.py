@@ -42,6 +42,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tune_hybrid import command_as_run  # benchmarks/ (the script's directory)
+
 from tecctl.control.build import build_controller
 from tecctl.control.controllers import PidController
 from tecctl.control.loop import run_closed_loop
@@ -109,6 +111,7 @@ def evaluate(models: dict[str, Path], grids: dict[str, list[dict[str, float]]],
     pairs = list(itertools.product(serials, serials))  # (model of, run on)
     refs = {p: (run_one(PidController, p, step), run_one(PidController, p, dist))
             for p in serials}
+    loaded = {s: load_model_resources({"greybox"}, path) for s, path in models.items()}
     rows: dict[str, list[dict[str, Any]]] = {}
     for name, grid in grids.items():
         rows[name] = []
@@ -116,7 +119,7 @@ def evaluate(models: dict[str, Path], grids: dict[str, list[dict[str, float]]],
             noise = NoiseOptions(meas_std_k=DEFAULT_MEAS_STD_K, **point)
             per_pair = {}
             for model_of, plant in pairs:
-                res = load_model_resources({"greybox"}, models[model_of], noise=noise)
+                res = dataclasses.replace(loaded[model_of], noise=noise)
 
                 def make(res: Any = res, name: str = name) -> Any:
                     return build_controller(name, res)
@@ -131,18 +134,6 @@ def evaluate(models: dict[str, Path], grids: dict[str, list[dict[str, float]]],
     return {"rows": rows,
             "pid": {p: {"step": r[0], "disturbance": r[1]} for p, r in refs.items()},
             "best": {k: min(v, key=lambda r: r["cost"])["point"] for k, v in rows.items()}}
-
-
-def command_as_run() -> str:
-    """The command line as run, less where it wrote."""
-    argv, shown = sys.argv[1:], []
-    while argv:
-        a = argv.pop(0)
-        if a in ("--out", "--copy-to"):
-            argv = argv[1:]
-        elif not a.startswith(("--out=", "--copy-to=")):
-            shown.append(a)
-    return " ".join(["python benchmarks/tune_estimator.py", *shown])
 
 
 def main() -> None:
@@ -171,7 +162,7 @@ def main() -> None:
     models = {s: fit_module(s, out, args.fast) for s in modules}
     fit_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    result = {"command": command_as_run(), "modules": modules, "fast": args.fast,
+    result = {"command": command_as_run("tune_estimator.py"), "modules": modules, "fast": args.fast,
               "fit_s": fit_s, "step_s": step.duration, "disturbance_s": dist.duration,
               "greybox": {s: _greybox_summary(p) for s, p in models.items()},
               **evaluate(models, grids, step, dist), "shipped": SHIPPED}

@@ -164,8 +164,8 @@ def main() -> None:
     finish(out, result, args.copy_to)
 
 
-def command_as_run() -> str:
-    """The command line as run, less where it wrote."""
+def command_as_run(script: str = "tune_hybrid.py") -> str:
+    """The command line of ``benchmarks/<script>`` as run, less where it wrote."""
     argv, shown = sys.argv[1:], []
     while argv:
         a = argv.pop(0)
@@ -173,7 +173,7 @@ def command_as_run() -> str:
             argv = argv[1:]
         elif not a.startswith(("--out=", "--copy-to=")):
             shown.append(a)
-    return " ".join(["python benchmarks/tune_hybrid.py", *shown])
+    return " ".join([f"python benchmarks/{script}", *shown])
 
 
 def finish(out: Path, result: dict[str, Any], copy_to: Path | None) -> None:
