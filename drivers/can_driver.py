@@ -15,7 +15,13 @@ raises :class:`~tecctl.errors.DeviceError` with the meaning from the DBC; a fail
 as NaN, which the base driver turns into a limit trip.
 
 Every age and timeout is measured on the driver's clock: the monotonic clock unless one is injected
-(a virtual clock needs a bus that advances it while the driver waits, as the tests' bus does).
+(a virtual clock needs a bus that advances it while the driver waits, as the tests' bus does). A
+status is dated when it reached the host, by the interface's reception timestamp (python-can's
+``Message.timestamp``, on the wall clock — or on the clock a bus names as ``timestamp_clock``), not
+when the driver happened to drain it: a 10 Hz sweep reading a 100 Hz stream would otherwise date a
+reading up to a read period late, and a board that stopped sending later still. A timestamp the
+driver cannot relate to its clock (none, or more than :data:`MAX_FRAME_AGE_S` off) dates the frame
+when it was drained.
 
 python-can and cantools are imported lazily, inside :meth:`CanDriver._open_device`.
 """
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar
@@ -43,6 +50,12 @@ log = logging.getLogger(__name__)
 COMMAND_BASE = 0x200
 STATUS_BASE = 0x180
 KEEPALIVE_S = 0.1
+#: a reception timestamp further than this from the bus's clock is on a clock the driver cannot
+#: relate to its own (an adapter's free-running hardware clock)
+MAX_FRAME_AGE_S = 1.0
+#: frames one drain takes at most (a flooded bus cannot hold a read forever; 1 s of a full
+#: 1 Mbit/s bus is ~8,000 frames)
+MAX_DRAIN_FRAMES = 10_000
 SNA_BELOW_C = -131.0  # ColdSideTemp raw -131072 (-131.072 degC) is "signal not available"
 
 
@@ -111,8 +124,11 @@ class CanDriver(Driver):
         self._db = load_database(self.dbc)
         self._cmd_msg = self._db.get_message_by_name("TEC_Command")
         self._status_msg = self._db.get_message_by_name("TEC_Status")
-        kwargs: dict[str, Any] = {"can_filters": [{"can_id": self.status_id, "can_mask": 0x7FF,
-                                                   "extended": False}]}
+        # no can_filters: python-can's recv(timeout=0) returns None at the first frame its own
+        # (software) filter drops, so a drain stopped at every other node's frame - or, on
+        # udp_multicast, at the echo of our own command - and left the newest status queued: the
+        # driver read a status one read period old. _take keeps only the status frames.
+        kwargs: dict[str, Any] = {}
         if self.interface is not None:
             kwargs["interface"] = self.interface
         if self.channel is not None:
@@ -183,15 +199,29 @@ class CanDriver(Driver):
             self.stats["lost_status_frames"] += gap - 1
         self._last_counter = counter
         self._latest = sig
-        self._latest_rx = self.clock.now()
+        self._latest_rx = self._received_at(msg)
         self._latest_fresh = True
         self.stats["status_frames"] += 1
+
+    def _received_at(self, msg: Any) -> float:
+        """When ``msg`` reached the host, on the driver's clock (module docstring)."""
+        now = self.clock.now()
+        stamp = float(getattr(msg, "timestamp", 0.0) or 0.0)
+        if stamp <= 0.0:
+            return now
+        bus_now = getattr(self._bus, "timestamp_clock", None) or time.time
+        age = bus_now() - stamp
+        if not -MAX_FRAME_AGE_S <= age <= MAX_FRAME_AGE_S:
+            return now  # a hardware clock not on the epoch: nothing to relate it to
+        return now - max(age, 0.0)
 
     def _drain(self) -> None:
         import can
 
         try:
-            while (msg := self._bus.recv(timeout=0.0)) is not None:
+            for _ in range(MAX_DRAIN_FRAMES):
+                if (msg := self._bus.recv(timeout=0.0)) is None:
+                    break
                 self._take(msg)
         except (can.CanError, OSError) as exc:
             raise DriverOperationError(f"CAN receive failed: {exc}") from None

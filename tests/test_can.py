@@ -223,3 +223,50 @@ def test_watchdog_on_an_injected_clock(channel: str) -> None:
     assert board.board.output_on
     bus.shutdown()
     host.shutdown()
+
+
+def test_a_read_takes_the_newest_status_past_other_nodes_frames(
+        channel: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Another node's frames (or, on udp_multicast, the echo of our own commands) between the
+    status frames: a read still drains the whole queue and returns the newest status. The
+    driver used to hand python-can a software filter, whose ``recv(timeout=0)`` returns None
+    at the first frame it drops, and so read a status one read period old."""
+    peer = can.Bus(interface="virtual", channel=channel)
+    counter = itertools.count(1)
+
+    def status(tc: float) -> can.Message:
+        return can.Message(arbitration_id=0x181, is_extended_id=False,
+                           data=encode_status(tc, 25.0, 0.0, 0.0, False, False, False, False, 0,
+                                              next(counter) & 0xF))
+
+    opened = can.Bus
+
+    def bus(**kwargs: Any) -> Any:  # the driver's bus, with its first status waiting
+        b = opened(**kwargs)
+        peer.send(status(25.0))
+        return b
+
+    monkeypatch.setattr(can, "Bus", bus)
+    d = CanDriver(interface="virtual", channel=channel)
+    try:
+        with d:
+            for k in range(1, 6):
+                peer.send(can.Message(arbitration_id=0x202, data=bytes(8), is_extended_id=False))
+                peer.send(status(25.0 + 0.1 * k))
+            assert d.read().tc == pytest.approx(25.5, abs=1e-3)
+            assert d.stats["status_frames"] == 6
+    finally:
+        peer.shutdown()
+
+
+def test_a_status_is_dated_by_its_reception_timestamp(channel: str) -> None:
+    """A status drained late is dated when it arrived (the interface's timestamp, moved onto
+    the driver's clock); one whose timestamp the driver cannot relate to its clock (none, or
+    an adapter's free-running hardware clock) is dated when drained."""
+    clock = VirtualClock(100.0)
+    d = CanDriver(interface="virtual", channel=channel, clock=clock)
+    d._bus = type("Bus", (), {"timestamp_clock": staticmethod(lambda: 5000.0)})()
+    msg = can.Message(arbitration_id=0x181, timestamp=4999.96)
+    assert d._received_at(msg) == pytest.approx(100.0 - 0.04)
+    for stamp in (0.0, 12.5):  # no timestamp; one on another clock (~5,000 s off)
+        assert d._received_at(can.Message(arbitration_id=0x181, timestamp=stamp)) == 100.0

@@ -339,8 +339,9 @@ def test_a_stale_can_status_is_stamped_when_it_arrived_and_marked(
     stale = lag < -tol
     assert stale.sum() >= 1, lag[-5:]  # rows reusing the status that stopped coming
     assert np.all(late[stale]) and np.all(late == (np.abs(lag) > tol))
-    tcs = [x["tc_c"] for x in rows]
-    assert all(tcs[k] == tcs[k - 1] for k in np.flatnonzero(stale))  # the same reading reused
+    # every stale row reuses the one status that stopped coming: its reading and its arrival
+    stale_rows = [rows[k] for k in np.flatnonzero(stale)]
+    assert len({(x["tc_c"], x["t_meas_s"]) for x in stale_rows}) == 1, stale_rows
     assert meta["late_samples"] == late.sum()
 
 

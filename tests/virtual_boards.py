@@ -79,6 +79,9 @@ class ClockedBus(can.BusABC):
         self._inner = can.Bus(interface="virtual", channel=channel)
         super().__init__(channel=channel, can_filters=can_filters)
         self.channel_info = f"virtual-clock bus {channel}"
+        # frames carry the board's send time on the shared virtual epoch: the driver dates a
+        # status by it (as by a real adapter's reception timestamp on the wall clock)
+        self.timestamp_clock = self.link.host.now
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self.link.check()
@@ -192,7 +195,8 @@ def make_rig(kind: str, *, faults: Sequence[str] = (), fault_delay: float = 0.5,
     link: BoardLink | CanLink
     if kind == "can":
         plan = FaultPlan.parse(list(faults), can_emu.SUPPORTED_FAULTS, fault_delay)
-        board: Any = can_emu.CanBoard(can.Bus(interface="virtual", channel=name), plant,
+        board: Any = can_emu.CanBoard(can.Bus(interface="virtual", channel=name,
+                                              preserve_timestamps=True), plant,
                                       faults=plan)
         link = CAN_LINKS[name] = CanLink(board, clock, board_clock)
     else:

@@ -166,7 +166,10 @@ class CanBoard:
             data = self._status_bytes()
         if "garble" in names:
             data = data[:5]
-        msg = can.Message(arbitration_id=STATUS_BASE + self.node, data=data, is_extended_id=False)
+        # stamped on the board's clock: a bus that preserves timestamps (the tests' virtual-time
+        # link) delivers when the frame left; a real bus stamps its own reception time over it
+        msg = can.Message(arbitration_id=STATUS_BASE + self.node, data=data, is_extended_id=False,
+                          timestamp=now)
         try:
             self.bus.send(msg)
             self.frames_sent += 1
