@@ -5,7 +5,10 @@
 1. one module (ThreeNodePlant) stepped at 10 ms: simulated seconds per wall second
    (target ≥ 1,000× real time);
 2. 100 modules at once (PlantBatch) at 10 ms: module-seconds per wall second (target ≥ 20,000);
-3. the full 80-run ``calibration`` sweep on ``sim``, end to end through the CLI in a subprocess
+3. the grey-box fit's free run (:func:`tecctl.plant.freerun.simulate_batch`: a finite-difference
+   Jacobian's 11 parameter sets x 3 runs x 300 samples of 0.1 s, 2 RK4 substeps) against the
+   elementwise stepper it used before, in the same process (the ratio is the figure);
+4. the full 80-run ``calibration`` sweep on ``sim``, end to end through the CLI in a subprocess
    (target < 10 s wall).
 
 A benchmark, not a test: the machines are shared, so each figure is the best of a few repeats.
@@ -83,6 +86,46 @@ def bench_batch_generic(n_modules: int, sim_s: float, repeats: int, preset: str)
     return n_modules * sim_s / best
 
 
+def bench_freerun(repeats: int, preset: str) -> tuple[float, float, float]:
+    """Free runs per wall s through simulate_batch and through the elementwise stepper it used
+    before (same parameters, currents and start), and their largest difference (K)."""
+    from tecctl.plant.freerun import simulate_batch
+    from tecctl.plant.params import PlantParams
+    from tecctl.plant.states import start_hidden
+
+    n_batch, n_runs, n_steps, dt, substeps = 11, 3, 300, 0.1, 2
+    base = module_params(preset, "SN0001").to_dict()
+    junction = base.pop("junction")
+    rng = np.random.default_rng(0)
+    p = PlantParams(**{k: np.asarray(v, float) * (1.0 + 0.05 * rng.standard_normal((n_batch, 1)))
+                       for k, v in base.items()}, junction=junction)
+    tc0 = np.array([25.0, 26.0, 27.0])
+    current = rng.uniform(-1.0, 1.0, (n_steps, n_runs))
+
+    def elementwise() -> np.ndarray:
+        step = make_stepper(p, dt, substeps)
+        tc = np.broadcast_to(tc0, (n_batch, n_runs)).astype(float)
+        tm, th = start_hidden(p, tc)
+        out = np.empty((n_steps, n_batch, n_runs))
+        for k in range(n_steps):
+            tc, tm, th = step(tc, tm, th, current[k], p.q_laser, p.t_amb)
+            out[k] = tc
+        return out
+
+    def matrix() -> np.ndarray:
+        return simulate_batch(p, tc0, current, dt, substeps)
+
+    best = {}
+    for name, f in (("elementwise", elementwise), ("matrix", matrix)):
+        best[name] = float("inf")
+        for _ in range(repeats):
+            t0 = _now()
+            f()
+            best[name] = min(best[name], _now() - t0)
+    diff = float(np.max(np.abs(matrix() - elementwise())))
+    return 1.0 / best["matrix"], 1.0 / best["elementwise"], diff
+
+
 def bench_sweep(repeats: int) -> tuple[float, dict[str, object]]:
     """Wall seconds of ``tecctl excite --profile calibration`` in a fresh process (imports included)."""
     exe = Path(sys.executable).with_name("tecctl")
@@ -134,6 +177,9 @@ def main() -> None:
     generic = bench_batch_generic(args.modules, batch_s, rep, args.preset)
     print(f"    (same batch via the generic make_stepper, the old PlantBatch path: "
           f"{generic:,.0f} module-s / s; PlantBatch is {many / generic:.1f}x faster)")
+    fast, slow, diff = bench_freerun(max(rep, 3), args.preset)
+    print(f"  grey-box free run (11x3x300) {fast:12,.1f} runs / s       "
+          f"{fast / slow:.1f}x the elementwise stepper's {slow:,.1f} (max difference {diff:.1e} K)")
     if not args.no_sweep:
         wall, summary = bench_sweep(1 if args.quick else 2)
         print(f"  calibration sweep (80 runs)  {wall:12.2f} s wall             target < 10 s     "

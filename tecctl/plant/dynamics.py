@@ -104,10 +104,15 @@ def make_stepper(p: PlantParams, dt: float, substeps: int = 1
     return step
 
 
-def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1
+def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1,
+                       batch_shape: tuple[int, ...] | None = None, lag_s: Any = None
                        ) -> Callable[[np.ndarray, Any, Any, Any], np.ndarray]:
     """Return ``step(x, current, q_laser, t_amb) -> x_new`` for a batch whose parameters are arrays
-    of shape (n,) (or floats), with the state ``x`` of shape (3, n) in °C (rows T_c, T_m, T_h).
+    of shape (n,) (or floats), with the state ``x`` of shape (3, n) in °C (rows T_c, T_m, T_h);
+    ``batch_shape``: the state's trailing shape where it is wider than the parameters' (a free
+    run's (n_batch, n_runs) for parameters of shape (n_batch, 1)). With ``lag_s`` (a float or an
+    array like the parameters) the state has a fourth row, a sensor following T_c with that
+    first-order lag (``ds/dt = (T_c - s) / lag_s``, integrated in the same RK4).
 
     The same RK4 as :func:`make_stepper`, rewritten for few, large numpy operations (a batch of a
     hundred modules is dominated by per-call overhead, not arithmetic): with the current held over
@@ -122,7 +127,8 @@ def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1
     icc, icm, ich = 1.0 / arr(p.c_c), 1.0 / arr(p.c_m), 1.0 / arr(p.c_h)
     g_cm, g_mh, g_ch, g_ha, g_ca = (arr(v) for v in (p.g_cm, p.g_mh, p.g_ch, p.g_ha, p.g_ca))
     shape = np.broadcast_shapes(*(a.shape for a in (icc, icm, ich, g_cm, g_mh, g_ch, g_ha, g_ca,
-                                                    arr(p.alpha_ref), arr(p.r_ref))))
+                                                    arr(p.alpha_ref), arr(p.r_ref))),
+                                *(() if batch_shape is None else (batch_shape,)))
 
     def rows(*vals: np.ndarray) -> np.ndarray:
         return np.stack([np.broadcast_to(v, shape) for v in vals])
@@ -134,9 +140,9 @@ def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1
                     rows(g_ch * ich, g_mh * ich, -(g_mh + g_ch + g_ha) * ich)])
     amb = rows(g_ca * icc, np.zeros(shape), g_ha * ich)  # times the ambient, in x
     # alpha(x)·T_K = alpha_ref·(1 + k1 x + k2 x²)(x + T_REF_K), a cubic in x; R(x) a quadratic
-    k1, k2 = arr(p.alpha_k1), arr(p.alpha_k2)
+    k1, k2 = np.broadcast_to(arr(p.alpha_k1), shape), np.broadcast_to(arr(p.alpha_k2), shape)
     seebeck = [T_REF_K + 0.0 * k1, 1.0 + T_REF_K * k1, k1 + T_REF_K * k2, k2]
-    r0 = arr(p.r_ref)
+    r0 = np.broadcast_to(arr(p.r_ref), shape)
     ohm = [r0, r0 * arr(p.r_k1), r0 * arr(p.r_k2)]
     j = 0 if p.junction == "c" else 1
     sign = np.zeros((3, *shape))  # Peltier heat: + on the cold junction, - on the hot one
@@ -152,6 +158,7 @@ def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1
     h2 = 0.5 * h
     h6 = h / 6.0
     einsum = np.einsum
+    inv_lag = None if lag_s is None else 1.0 / np.asarray(lag_s, dtype=float)
 
     def step(x_c: np.ndarray, i: Any, q: Any, ta: Any) -> np.ndarray:
         i2 = i * i
@@ -163,14 +170,17 @@ def make_batch_stepper(p: PlantParams, dt: float, substeps: int = 1
         c3 = pel[3] * i
 
         def rhs(x: np.ndarray) -> np.ndarray:
-            r = einsum("kln,ln->kn", m, x)
+            nodes = x[:3] if inv_lag is not None else x
+            r = einsum("kl...,l...->k...", m, nodes)
             r += b
-            t = c3 * x
+            t = c3 * nodes
             t += c2
-            t *= x
-            t *= x
+            t *= nodes
+            t *= nodes
             r += t
-            return r
+            if inv_lag is None:
+                return r
+            return np.concatenate([r, ((x[0] - x[3]) * inv_lag)[None]])
 
         x = x_c + off
         for _ in range(substeps):

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from tecctl.plant.dynamics import make_stepper
+from tecctl.plant.dynamics import make_batch_stepper
 from tecctl.plant.params import PlantParams
 from tecctl.plant.states import start_hidden, time_constants
 
@@ -22,18 +22,20 @@ def simulate_batch(p: PlantParams, tc0: np.ndarray, current: np.ndarray, dt: flo
     (n_steps, n_runs) or (n_steps, n_batch, n_runs). Hidden nodes start settled at ``tc0``
     (:func:`tecctl.plant.states.start_hidden`) unless ``hidden0`` gives them.
     """
-    step = make_stepper(p, dt, substeps)
     shape = np.broadcast_shapes(np.shape(tc0), *(np.shape(v) for k, v in p.to_dict().items()
                                                   if k != "junction"))
+    # the matrix form of the same RK4 (few, larger numpy operations): a free run's arrays are
+    # small, (n_batch, n_runs), so per-operation overhead is the cost, ~3.7x less than the
+    # elementwise right-hand side's (benchmarks/plant.py)
+    step = make_batch_stepper(p, dt, substeps, batch_shape=shape)
     tc = np.broadcast_to(tc0, shape).astype(float)
     tm, th = start_hidden(p, tc) if hidden0 is None else hidden0
-    tm = np.broadcast_to(tm, shape).astype(float)
-    th = np.broadcast_to(th, shape).astype(float)
+    x = np.stack([tc, np.broadcast_to(tm, shape), np.broadcast_to(th, shape)])
     out = np.empty((current.shape[0], *shape))
     q, ta = p.q_laser, p.t_amb
     for k in range(current.shape[0]):
-        tc, tm, th = step(tc, tm, th, current[k], q, ta)
-        out[k] = tc
+        x = step(x, current[k], q, ta)
+        out[k] = x[0]
     return out
 
 

@@ -25,7 +25,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from tecctl.plant.dynamics import make_rhs
+from tecctl.plant.dynamics import make_batch_stepper, make_rhs
 from tecctl.plant.params import PlantParams
 from tecctl.plant.states import rest_hidden, start_hidden
 
@@ -243,32 +243,17 @@ def simulate_lagged(p: PlantParams, lag_s: Any, tc0: np.ndarray, current: np.nda
     (n_steps, n_runs) or (n_steps, n_batch, n_runs) as :func:`tecctl.plant.freerun.
     simulate_batch` (parameters and ``lag_s`` may be arrays of shape (n_batch, 1)). Every run
     starts settled with the sensor at the node (``s = T_c = tc0``)."""
-    rhs = make_rhs(p)
     shape = np.broadcast_shapes(np.shape(tc0), np.shape(lag_s),
                                 *(np.shape(v) for k, v in p.to_dict().items() if k != "junction"))
+    step = make_batch_stepper(p, dt, substeps, batch_shape=shape, lag_s=lag_s)
     tc = np.broadcast_to(tc0, shape).astype(float)
     tm, th = start_hidden(p, tc)
-    tm = np.broadcast_to(tm, shape).astype(float)
-    th = np.broadcast_to(th, shape).astype(float)
-    s = tc.copy()
-    inv_lag = 1.0 / np.asarray(lag_s, dtype=float)
+    x = np.stack([tc, np.broadcast_to(tm, shape), np.broadcast_to(th, shape), tc])
     q, ta = p.q_laser, p.t_amb
-    h = dt / substeps
-    h2, h6 = 0.5 * h, h / 6.0
     out = np.empty((current.shape[0], *shape))
     for k in range(current.shape[0]):
-        i = current[k]
-        for _ in range(substeps):
-            k1 = (*rhs(tc, tm, th, i, q, ta), (tc - s) * inv_lag)
-            a = (tc + h2 * k1[0], tm + h2 * k1[1], th + h2 * k1[2], s + h2 * k1[3])
-            k2 = (*rhs(a[0], a[1], a[2], i, q, ta), (a[0] - a[3]) * inv_lag)
-            b = (tc + h2 * k2[0], tm + h2 * k2[1], th + h2 * k2[2], s + h2 * k2[3])
-            k3 = (*rhs(b[0], b[1], b[2], i, q, ta), (b[0] - b[3]) * inv_lag)
-            c = (tc + h * k3[0], tm + h * k3[1], th + h * k3[2], s + h * k3[3])
-            k4 = (*rhs(c[0], c[1], c[2], i, q, ta), (c[0] - c[3]) * inv_lag)
-            tc, tm, th, s = (v + h6 * (d1 + 2.0 * (d2 + d3) + d4) for v, d1, d2, d3, d4 in
-                             zip((tc, tm, th, s), k1, k2, k3, k4, strict=True))
-        out[k] = s
+        x = step(x, current[k], q, ta)
+        out[k] = x[3]
     return out
 
 
