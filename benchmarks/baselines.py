@@ -3,6 +3,7 @@
     python benchmarks/baselines.py --out reports/baselines      # sweeps and fits SN0001 itself
     python benchmarks/baselines.py --models-paper DIR --models-butterfly DIR --out reports/baselines
     python benchmarks/baselines.py --report-only --out reports/baselines   # rebuild the markdown
+    python benchmarks/baselines.py --fast --out /tmp/baselines   # every row, short (the tests)
 
 Each ``--models-*`` directory is a ``tecctl fit --budget 20% --model both`` output fitted on module
 SN0001 of that preset (paper: ``calibration`` profile; butterfly: ``calibration-small``), with its
@@ -14,6 +15,11 @@ SN0001), ``mpc`` (grey-box model of SN0001), ``mpc-fixed-q`` (the same with a fi
 noise, the ablation of the adaptive filter), ``mpc-oracle`` (true parameters, bounds study only),
 ``pinn+pid+pull`` (tecctl's hybrid; ``pinn+pid`` is the paper's), ``ukf+ff+pid``; the time-optimal bound and the noise floor. Robustness: the same
 SN0001 gains/models run on SN0002 (±10 % spread), and the step with a 1 K ambient drift.
+
+``--fast`` runs the same code, every row and bound, for the test suite: the sweeps capped at
+:data:`FAST_SWEEP_S`, :data:`FAST_EPOCHS` training epochs and the grey-box search's quick form,
+and short scenario records (:func:`scenarios`); its report says so in its header. It refuses an
+``OUT`` that holds a full run's cache, and a full run refuses one that holds a fast run's.
 """
 
 from __future__ import annotations
@@ -24,6 +30,9 @@ import inspect
 import itertools
 import json
 import math
+import os
+import shlex
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -49,10 +58,31 @@ ROBUST = ("autotuned-pid", "searched-pid", "mpc", "mpc-fixed-q", "auto")
 FIXED_Q = NoiseOptions(q_dist_w=3e-3, q_boost=1.0)
 BEST = "mpc"
 FIT_ON, RUN_ON = "SN0001", "SN0002"
+# --fast: each sweep capped (s), the nets' epochs, and the records of scenarios(fast=True)
+FAST_SWEEP_S = 600.0
+FAST_EPOCHS = 20
+FAST_MARKER = "fast.json"
 
 
-def ambient_step() -> Scenario:
-    s = load_scenario("step")
+def scenarios(fast: bool = False) -> dict[str, Scenario]:
+    """The scenarios run: the built-ins, or in ``--fast`` mode shortened copies whose segments
+    still end in a settled steady-state window (metrics' 10 s) and leave a settled step HOLD_S:
+    the step's record cut, tracking's first two changes 15 s apart, the disturbance's first
+    pulse alone, at t = 3 s. Fresh objects each call."""
+    full = {sc: load_scenario(sc) for sc in SCENARIOS}
+    if not fast:
+        return full
+    step, tr, dist = full["step"], full["tracking"], full["disturbance"]
+    first = dist.disturbances[0]
+    return {"step": dataclasses.replace(step, duration=20.0),
+            "tracking": dataclasses.replace(tr, duration=35.0, setpoints=[
+                tr.setpoints[0], tr.setpoints[1], (20.0, tr.setpoints[2][1])]),
+            "disturbance": dataclasses.replace(dist, duration=18.0, disturbances=[
+                dataclasses.replace(first, start=3.0)])}
+
+
+def ambient_step(step: Scenario | None = None) -> Scenario:
+    s = load_scenario("step") if step is None else step
     return Scenario("step+ambient", "step 25 -> 27 °C with the ambient drifting +1 K over the run",
                     s.duration, s.initial_tc, list(s.setpoints),
                     [Disturbance("ambient", 0.0, s.duration, 1.0)])
@@ -68,9 +98,10 @@ def run_all(args: argparse.Namespace) -> None:
 
     runs = args.out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
+    scens = scenarios(args.fast)  # the bounds' records; each job gets its own copy
     for preset in args.presets.split(","):
         given = getattr(args, f"models_{preset}")
-        mdir = Path(given) if given else fit_models(preset, args.out / "models")
+        mdir = Path(given) if given else fit_models(preset, args.out / "models", args.fast)
         tune_path = args.out / f"gains_{preset}_{FIT_ON}.json"
         if tune_path.is_file():
             tuning = TuneResult.load(tune_path)
@@ -91,10 +122,10 @@ def run_all(args: argparse.Namespace) -> None:
             {"controller_used": choice[0], "fallback_reason": choice[1]}, indent=1))
         jobs: list[tuple[str, str, Scenario]] = []
         for sc in SCENARIOS:
-            jobs += [(c, FIT_ON, load_scenario(sc)) for c in CONTROLLERS]
+            jobs += [(c, FIT_ON, scenarios(args.fast)[sc]) for c in CONTROLLERS]
         for sc in ("step", "disturbance"):
-            jobs += [(c, RUN_ON, load_scenario(sc)) for c in ROBUST]
-        jobs += [(c, FIT_ON, ambient_step()) for c in ROBUST]
+            jobs += [(c, RUN_ON, scenarios(args.fast)[sc]) for c in ROBUST]
+        jobs += [(c, FIT_ON, ambient_step(scenarios(args.fast)["step"])) for c in ROBUST]
         for name, module, scen in jobs:
             key = f"{preset}__{scen.name}__{module}__{name.replace('+', '_')}"
             path = runs / f"{key}.json"
@@ -124,20 +155,21 @@ def run_all(args: argparse.Namespace) -> None:
             np.savez(runs / f"{key}.npz", t=res.t, tc=tc, u=res.current, r=res.setpoint)
         bpath = runs / f"{preset}__bounds.json"
         have = json.loads(bpath.read_text()) if bpath.is_file() else {}
-        bpath.write_text(json.dumps(compute_bounds(preset, have), indent=1))
+        bpath.write_text(json.dumps(compute_bounds(preset, have, scens), indent=1))
 
 
 SWEEP_PROFILE = {"paper": "calibration", "butterfly": "calibration-small"}
 
 
-def fit_models(preset: str, work: Path) -> Path:
+def fit_models(preset: str, work: Path, fast: bool = False) -> Path:
     """What ``tecctl excite`` + ``tecctl fit --budget 20% --model both`` make for module FIT_ON
     of ``preset`` (the profile of :data:`SWEEP_PROFILE`), through the library; reused when a
-    complete fit is already under ``work``."""
+    complete fit is already under ``work``. ``fast``: the sweep capped at FAST_SWEEP_S, the nets
+    trained FAST_EPOCHS epochs, the grey-box search's quick form (``TECCTL_GREYBOX_SEARCH``)."""
     from tecctl.acceptance.simsweep import simulated_sweep
     from tecctl.commands.fit import fit
     from tecctl.errors import ConfigError
-    from tecctl.fitting import FitOptions, fit_module
+    from tecctl.fitting import GREYBOX_SEARCH_ENV, FitOptions, fit_module
     from tecctl.surrogate.artifact import load_greybox
 
     out = work / preset
@@ -148,16 +180,32 @@ def fit_models(preset: str, work: Path) -> Path:
     except ConfigError:
         pass
     sweep = work / f"sweep_{preset}"
-    simulated_sweep(preset, FIT_ON, sweep, profile=SWEEP_PROFILE[preset])
+    if not fast:
+        simulated_sweep(preset, FIT_ON, sweep, profile=SWEEP_PROFILE[preset])
+        default = inspect.signature(fit).parameters
+        fit_module(sweep, out, FitOptions(budget="20%", model="both", seed=default["seed"].default,
+                                          max_epochs=default["max_epochs"].default))
+        return out
+    simulated_sweep(preset, FIT_ON, sweep, profile=SWEEP_PROFILE[preset], duration=FAST_SWEEP_S)
     default = inspect.signature(fit).parameters
-    fit_module(sweep, out, FitOptions(budget="20%", model="both", seed=default["seed"].default,
-                                      max_epochs=default["max_epochs"].default))
+    before = os.environ.get(GREYBOX_SEARCH_ENV)
+    os.environ[GREYBOX_SEARCH_ENV] = "quick"
+    try:
+        fit_module(sweep, out, FitOptions(budget="20%", model="both", seed=default["seed"].default,
+                                          max_epochs=FAST_EPOCHS))
+    finally:
+        if before is None:
+            del os.environ[GREYBOX_SEARCH_ENV]
+        else:
+            os.environ[GREYBOX_SEARCH_ENV] = before
     return out
 
 
-def compute_bounds(preset: str, have: dict[str, Any] | None = None) -> dict[str, Any]:
+def compute_bounds(preset: str, have: dict[str, Any] | None = None,
+                   scens: dict[str, Scenario] | None = None) -> dict[str, Any]:
     """The bounds of one preset; the LP estimates (minutes) are kept from ``have`` when there,
-    the certified brackets and the rest (seconds) are always recomputed."""
+    the certified brackets and the rest (seconds) are always recomputed. ``scens``: the
+    scenarios run (:func:`scenarios`; the built-ins when None)."""
     from tecctl.control.bounds import (
         disturbance_bound,
         min_settling_time,
@@ -168,7 +216,7 @@ def compute_bounds(preset: str, have: dict[str, Any] | None = None) -> dict[str,
     have = have or {}
     p = module_params(preset, FIT_ON)
     out: dict[str, Any] = {}
-    tr = load_scenario("tracking")
+    tr = load_scenario("tracking") if scens is None else scens["tracking"]
     if "settling_s" in have.get("step", {}):
         out["step"] = {k: have["step"][k] for k in ("settling_s", "settling_nonlinear_s",
                                                     "max_violation_mk")}
@@ -183,7 +231,7 @@ def compute_bounds(preset: str, have: dict[str, Any] | None = None) -> dict[str,
                            "settling_mean_s": float(np.mean([c["settling_s"] for c in changes])),
                            "settling_nonlinear_each_s": [c["settling_nonlinear_s"]
                                                          for c in changes]}
-    step = load_scenario("step")
+    step = load_scenario("step") if scens is None else scens["step"]
     out["step"]["bracket"] = with_rmse(settling_bracket(p, 25.0, 27.0), step.duration)
     brackets = [settling_bracket(p, a[1], b[1]) for a, b in itertools.pairwise(tr.setpoints)]
     out["tracking"]["bracket"] = with_rmse({
@@ -214,10 +262,11 @@ def with_rmse(bracket: dict[str, Any], duration_s: float) -> dict[str, Any]:
 HOLD_S = 10.0
 
 
-def step_settling(r: dict[str, Any]) -> str:
-    """A step run's ±10 mK settling cell under the HOLD_S rule (the step scenario's record)."""
+def step_settling(r: dict[str, Any], step: Scenario | None = None) -> str:
+    """A step run's ±10 mK settling cell under the HOLD_S rule (the record of ``step``, the
+    step scenario run; the built-in when None)."""
     v = r.get("settling_s")
-    step = load_scenario("step")
+    step = load_scenario("step") if step is None else step
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "not settled within the record"
     held = step.duration - step.setpoints[-1][0] - float(v)
@@ -261,14 +310,17 @@ def under_lower_bound(runs: dict[Any, Any], preset: str, bracket: dict[str, Any]
     return f"the furthest step run here is {100 * -worst:.2g} % under it"
 
 
-def write_report(out: Path) -> None:
+def write_report(out: Path, fast: bool = False, command: str = "python benchmarks/baselines.py"
+                 ) -> None:
+    """``OUT/baselines.md`` from the cache; ``command``: the invocation the header names."""
     runs = load_runs(out)
+    scens = scenarios(fast)
     bounds = {p: json.loads((out / "runs" / f"{p}__bounds.json").read_text())
               for p in PRESETS if (out / "runs" / f"{p}__bounds.json").is_file()}
     autos = {p: json.loads((out / f"auto_{p}.json").read_text())
              for p in PRESETS if (out / f"auto_{p}.json").is_file()}
     L = ["# Honest baselines: autotuned PID, MPC and the physical bounds (issue 8)\n",
-         "Generated by `python benchmarks/baselines.py`. Plant: the simulator, 100 Hz, ±1.5 A, "
+         f"Generated by `{command}`. Plant: the simulator, 100 Hz, ±1.5 A, "
          "2 mK sensor noise (seed 0); metrics on the true T_c, as in `control.md`. Models and "
          f"gains are fitted/tuned on module {FIT_ON} (surrogates and grey-box: `tecctl fit "
          "--budget 20% --model both`, paper on the `calibration` sweep, butterfly on "
@@ -285,6 +337,14 @@ def write_report(out: Path) -> None:
              f"on `{p}` it ran **`{a['controller_used']}`**"
              + (f" ({a['fallback_reason']})" if a.get("fallback_reason") else "")
              for p, a in autos.items()) + ".\n"]
+    if fast:
+        L.append(f"**Fast mode** (`--fast`): every row and bound of the full run, on sweeps capped "
+                 f"at {FAST_SWEEP_S:.0f} s, {FAST_EPOCHS} training epochs and the grey-box search's "
+                 "quick form (where no `--models-*` was given) and short records ("
+                 + "; ".join(f"{name} {sc.duration:.0f} s" for name, sc in scens.items())
+                 + f", the disturbance's one pulse at {scens['disturbance'].disturbances[0].start:g}"
+                 " s): a check of the report's structure, not the benchmark's figures (those are "
+                 "the full run's, `benchmarks/reports/baselines.md`).\n")
     summary: dict[str, list[Goal]] = {}
     for preset in PRESETS:
         L.append(f"\n## Preset `{preset}`\n")
@@ -301,7 +361,7 @@ def write_report(out: Path) -> None:
                 if r is None:
                     L.append(f"| {c} | (not run) |||||||")
                     continue
-                cell = step_settling(r) if sc == "step" else f(r.get(sk))
+                cell = step_settling(r, scens["step"]) if sc == "step" else f(r.get(sk))
                 L.append(f"| {c} | {cell} | {f(r['rmse_mk'], 1)} | "
                          f"{f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
                          f"{f(r.get('overshoot_mk'), 1)} | {f(r.get('peak_dev_mk'), 1)} | "
@@ -365,7 +425,7 @@ def write_report(out: Path) -> None:
                 r = runs.get((preset, sc, mod, c))
                 if r is None:
                     continue
-                cell = step_settling(r) if sc in ("step", "step+ambient") else \
+                cell = step_settling(r, scens["step"]) if sc in ("step", "step+ambient") else \
                     f(r.get("settling_s"))
                 L.append(f"| {sc} on {mod} | {c} | {cell} | {f(r['rmse_mk'], 1)} "
                          f"| {f(r['stability_mk'])} | {f(r['ss_error_mk'])} | "
@@ -537,14 +597,21 @@ FIGURES = {
 }
 
 
-def plot(out: Path) -> None:
-    """One PNG per figure: both presets side by side, T_c (or its error) above the current."""
+def plot(out: Path, fast: bool = False) -> None:
+    """One PNG per figure: both presets side by side, T_c (or its error) above the current
+    (``fast``: the disturbance window moved with the fast record's pulse)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    shift = {}
+    if fast:
+        shift["disturbance"] = (scenarios(True)["disturbance"].disturbances[0].start
+                                - load_scenario("disturbance").disturbances[0].start)
     for fig_name, (sc, mod, ctrls, (t0, t1), zoom) in FIGURES.items():
+        if fig_name in shift:
+            t0, t1 = t0 + shift[fig_name], t1 + shift[fig_name]
         fig, axes = plt.subplots(2, 2, figsize=(12, 7), squeeze=False, sharex="col")
         drawn = False
         for j, preset in enumerate(PRESETS):
@@ -574,6 +641,19 @@ def plot(out: Path) -> None:
         plt.close(fig)
 
 
+def check_cache(out: Path, fast: bool) -> None:
+    """Refuse to mix a --fast run's cache with a full run's under one ``out``; mark a fast one."""
+    marker = out / FAST_MARKER
+    if not fast:
+        if marker.is_file():
+            raise SystemExit(f"{out} holds a --fast run's cache: give a full run another --out")
+        return
+    if not marker.is_file() and any((out / "runs").glob("*.json")):
+        raise SystemExit(f"{out} holds a full run's cache: give the --fast run another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps({"fast": True}, indent=1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("reports/baselines"))
@@ -581,11 +661,20 @@ def main() -> None:
     ap.add_argument("--models-butterfly", default=None)
     ap.add_argument("--presets", default=",".join(PRESETS))
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--fast", action="store_true",
+                    help="every row and bound on short sweeps, fits and records (the tests)")
     args = ap.parse_args()
+    check_cache(args.out, args.fast)
     if not args.report_only:
         run_all(args)
-    write_report(args.out)
-    plot(args.out)
+    if args.fast:
+        command = shlex.join(["python", "benchmarks/baselines.py", "--fast",
+                              *(a for a in sys.argv[1:] if a != "--fast")])
+        write_report(args.out, fast=True, command=command)
+        plot(args.out, fast=True)
+    else:
+        write_report(args.out)
+        plot(args.out)
     print(f"report: {args.out / 'baselines.md'}")
 
 
