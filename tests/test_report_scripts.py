@@ -469,3 +469,20 @@ def test_baselines_report_script(tmp_path: Path) -> None:
                           "--report-only", "--out", str(out)], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=120.0)
     assert res.returncode != 0 and "holds a --fast run's cache" in res.stderr
+
+
+@pytest.mark.slow
+def test_plant_benchmark_script() -> None:
+    """benchmarks/plant.py --quick --no-sweep (~30 s): every figure line prints, and the grey-box
+    free run it times (the matrix RK4) agrees with the elementwise stepper it replaced."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), str(ROOT / ".typecheck"), os.environ.get("PYTHONPATH", "")])}
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "plant.py"), "--quick",
+                          "--no-sweep", "--modules", "10"], env=env, capture_output=True,
+                         text=True, timeout=600.0)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    for label in ("one module, 10 ms steps", "10 modules, 10 ms steps", "generic make_stepper",
+                  "grey-box free run"):
+        assert label in res.stdout, res.stdout
+    diff = re.search(r"max difference ([0-9.e+-]+) K", res.stdout)
+    assert diff is not None and float(diff.group(1)) < 1e-9, res.stdout
