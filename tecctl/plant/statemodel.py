@@ -25,9 +25,10 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from tecctl.plant.dynamics import make_batch_stepper, make_rhs
+from tecctl.plant.dynamics import make_rhs
+from tecctl.plant.freerun import simulate_batch
 from tecctl.plant.params import PlantParams
-from tecctl.plant.states import rest_hidden, start_hidden
+from tecctl.plant.states import rest_hidden
 
 
 @runtime_checkable
@@ -243,18 +244,7 @@ def simulate_lagged(p: PlantParams, lag_s: Any, tc0: np.ndarray, current: np.nda
     (n_steps, n_runs) or (n_steps, n_batch, n_runs) as :func:`tecctl.plant.freerun.
     simulate_batch` (parameters and ``lag_s`` may be arrays of shape (n_batch, 1)). Every run
     starts settled with the sensor at the node (``s = T_c = tc0``)."""
-    shape = np.broadcast_shapes(np.shape(tc0), np.shape(lag_s),
-                                *(np.shape(v) for k, v in p.to_dict().items() if k != "junction"))
-    step = make_batch_stepper(p, dt, substeps, batch_shape=shape, lag_s=lag_s)
-    tc = np.broadcast_to(tc0, shape).astype(float)
-    tm, th = start_hidden(p, tc)
-    x = np.stack([tc, np.broadcast_to(tm, shape), np.broadcast_to(th, shape), tc])
-    q, ta = p.q_laser, p.t_amb
-    out = np.empty((current.shape[0], *shape))
-    for k in range(current.shape[0]):
-        x = step(x, current[k], q, ta)
-        out[k] = x[3]
-    return out
+    return simulate_batch(p, tc0, current, dt, substeps, lag_s=lag_s)
 
 
 def simulate_lti(lam: np.ndarray, b0: np.ndarray, b1: np.ndarray, b2: np.ndarray,
